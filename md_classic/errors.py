@@ -1,0 +1,21 @@
+"""Errors raised for bad user input.
+
+Every problem with a file the user gave us is reported as one :class:`InputError` that names
+the file and says what is wrong, so the CLI can print a single line and exit non-zero.
+"""
+from __future__ import annotations
+
+import os
+
+
+class InputError(ValueError):
+    """A user-supplied file or argument is unusable.
+
+    ``path`` is the offending file (or ``None`` for a plain argument), ``problem`` a short
+    human-readable reason.
+    """
+
+    def __init__(self, path: str | os.PathLike | None, problem: str):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path else problem)

@@ -1,0 +1,117 @@
+"""The reference objective's regularisers, each a pure function plus its VJP.
+
+Weights and normalisations are the torch implementation's (``../shared/docs/REFERENCE.md``):
+means over the frames being optimised (the curriculum window) and over elements. The render
+term lives in :mod:`md_classic.objective` because it needs the face buffers.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .models.base import ParamGroup
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the reference objective (torch defaults: 5, 0.01, 0.1, 0.01, 0.5)."""
+
+    render: float = 5.0
+    depth: float = 0.01
+    smooth: float = 0.1
+    fidelity: float = 0.01
+    jacobian: float = 0.5
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LossWeights":
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown loss weight(s): {', '.join(sorted(unknown))}")
+        return cls(**{k: float(v) for k, v in d.items()})
+
+
+def _sign(x):
+    # d|x|/dx, taking 0 at the kink as torch's abs backward does
+    return np.sign(x)
+
+
+def depth_loss(view_z: np.ndarray, reference_delta: np.ndarray, weight: float) -> float:
+    """``w * mean_{l,n} |(mean_n z^l - z^l_n) - (mean_n z^0 - z^0_n)|``.
+
+    view_z: [L, N] view-space depth of every vertex in the frames of the window;
+    reference_delta: [N] ``mean(z^0) - z^0_n`` of the reference pose.
+    """
+    delta = view_z.mean(axis=1, keepdims=True) - view_z
+    return float(weight * np.abs(delta - reference_delta).mean())
+
+
+def depth_loss_vjp(view_z: np.ndarray, reference_delta: np.ndarray, weight: float,
+                   g: float = 1.0) -> np.ndarray:
+    """Gradient of :func:`depth_loss` w.r.t. ``view_z``: [L, N]."""
+    L, N = view_z.shape
+    delta = view_z.mean(axis=1, keepdims=True) - view_z
+    s = g * weight * _sign(delta - reference_delta) / (L * N)
+    # delta_n = mean(z) - z_n: d/dz_m = 1/N - [n == m]
+    return s.sum(axis=1, keepdims=True) / N - s
+
+
+def smoothness_loss(params: np.ndarray, groups: list[ParamGroup], weight: float) -> float:
+    """``w * sum_groups mean |p^{l+1} - p^l| / n_groups`` over consecutive frames. params [L, P]."""
+    if params.shape[0] < 2:
+        return 0.0
+    d = np.diff(params, axis=0)
+    return float(weight * sum(np.abs(d[:, g.slice]).mean() for g in groups) / len(groups))
+
+
+def smoothness_loss_vjp(params: np.ndarray, groups: list[ParamGroup], weight: float,
+                        g: float = 1.0) -> np.ndarray:
+    """Gradient of :func:`smoothness_loss` w.r.t. ``params``: [L, P]."""
+    out = np.zeros_like(params)
+    if params.shape[0] < 2:
+        return out
+    d = np.diff(params, axis=0)
+    for grp in groups:
+        sd = g * weight * _sign(d[:, grp.slice]) / (d.shape[0] * grp.size * len(groups))
+        out[1:, grp.slice] += sd
+        out[:-1, grp.slice] -= sd
+    return out
+
+
+def fidelity_loss(params: np.ndarray, groups: list[ParamGroup], weight: float) -> float:
+    """``w * sum_{fidelity groups} mean |p^l| / (n_groups - 1)`` (absolute values, not offsets)."""
+    sel = [g for g in groups if g.fidelity]
+    if not sel:
+        return 0.0
+    return float(weight * sum(np.abs(params[:, g.slice]).mean() for g in sel) / max(len(groups) - 1, 1))
+
+
+def fidelity_loss_vjp(params: np.ndarray, groups: list[ParamGroup], weight: float,
+                      g: float = 1.0) -> np.ndarray:
+    """Gradient of :func:`fidelity_loss` w.r.t. ``params``: [L, P]."""
+    out = np.zeros_like(params)
+    denom = max(len(groups) - 1, 1)
+    for grp in groups:
+        if grp.fidelity:
+            x = params[:, grp.slice]
+            out[:, grp.slice] = g * weight * _sign(x) / (x.size * denom)
+    return out
+
+
+_EYE9 = np.eye(3).ravel()
+
+
+def jacobian_loss(params: np.ndarray, group: ParamGroup, weight: float) -> float:
+    """NJF: ``w * (mean (J - I)^2 + mean |J - I|) / 2`` over frames, faces and the 9 entries."""
+    d = params[:, group.slice].reshape(params.shape[0], -1, 9) - _EYE9
+    return float(weight * ((d ** 2).mean() + np.abs(d).mean()) / 2)
+
+
+def jacobian_loss_vjp(params: np.ndarray, group: ParamGroup, weight: float,
+                      g: float = 1.0) -> np.ndarray:
+    """Gradient of :func:`jacobian_loss` w.r.t. ``params``: [L, P]."""
+    out = np.zeros_like(params)
+    d = params[:, group.slice].reshape(params.shape[0], -1, 9) - _EYE9
+    gd = g * weight * (2 * d + _sign(d)) / (2 * d.size)
+    out[:, group.slice] = gd.reshape(params.shape[0], -1)
+    return out

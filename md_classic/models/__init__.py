@@ -1,0 +1,1 @@
+"""Animation models: the interface (base), NJF deformation (njf) and mesh preparation (prepare)."""

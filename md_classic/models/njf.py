@@ -1,0 +1,211 @@
+"""Neural Jacobian Fields deformation (MotionDreamer's NJF model) with hand-written VJPs.
+
+Per frame the parameters are per-face 3x3 Jacobians J_i (row k = gradient on face i of the
+k-th output coordinate), a rotation vector, a translation and a rotation centre. Vertices are
+
+    Phi = argmin_Phi sum_i |f_i| ||grad_i(Phi) - J_i||^2     (Poisson solve, L Phi = G^T A J)
+    u   = Phi - mean(Phi) + mean(rest vertices)
+    u'  = R(rot) (u - c) + c + 0.1 t.
+
+L = G^T A G is the cotangent Laplacian. Its constant null space is removed by pinning one
+vertex and then re-centring, so J = I reproduces the rest mesh exactly: G^T A maps I and the
+per-face tangent projections P_i = G(rest) to the same right-hand side, because the gradients
+of the hat functions are tangent to their faces and thus annihilate the normal part n n^T.
+
+L is factorised once in ``__init__`` and the factor reused for all frames (one multi-RHS solve
+per call) and for the adjoint (L is symmetric, so the adjoint solve is the same solve).
+"""
+from __future__ import annotations
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+
+from md_classic.errors import InputError
+from md_classic.models.base import AnimationModel, ParamGroup
+from md_classic.models.prepare import check_mesh_arrays, vertex_components, zero_area_faces
+from md_classic.rotation import axis_angle_to_matrix, axis_angle_to_matrix_vjp
+
+# The torch code multiplies the learnt translation by 0.1 (a step-size rescaling).
+TRANSLATION_SCALE = 0.1
+
+
+def rigid_transform(u: np.ndarray, rot: np.ndarray, trans: np.ndarray,
+                    center: np.ndarray) -> np.ndarray:
+    """u' = R(rot) (u - c) + c + 0.1 t per frame.
+
+    u [L, N, 3]; rot, trans, center [L, 3] -> [L, N, 3].
+    """
+    u, rot, trans, center = (np.asarray(x, dtype=np.float64) for x in (u, rot, trans, center))
+    R = axis_angle_to_matrix(rot)
+    c = center[:, None, :]
+    return np.einsum("lab,lnb->lna", R, u - c) + c + TRANSLATION_SCALE * trans[:, None, :]
+
+
+def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, center: np.ndarray,
+                        g: np.ndarray):
+    """VJP of :func:`rigid_transform`.
+
+    u [L, N, 3]; rot, trans, center [L, 3]; g = dLoss/du' [L, N, 3]
+    -> (g_u [L, N, 3], g_rot [L, 3], g_trans [L, 3], g_center [L, 3]).
+    """
+    u, rot, center, g = (np.asarray(x, dtype=np.float64) for x in (u, rot, center, g))
+    R = axis_angle_to_matrix(rot)
+    g_u = np.einsum("lab,lna->lnb", R, g)  # R^T g per vertex
+    g_R = np.einsum("lna,lnb->lab", g, u - center[:, None, :])
+    g_rot = axis_angle_to_matrix_vjp(rot, g_R)
+    g_sum = g.sum(axis=1)
+    g_trans = TRANSLATION_SCALE * g_sum
+    # c enters as +c and through -R c: sum_n (g_n - R^T g_n).
+    g_center = g_sum - g_u.sum(axis=1)
+    return g_u, g_rot, g_trans, g_center
+
+
+def _factorize(A: sp.csc_matrix):
+    """Factorise the SPD matrix A [n, n] once; returns solve(b [n, k]) -> x [n, k]."""
+    try:
+        from sksparse.cholmod import cholesky  # faster when available; optional dependency
+    except ImportError:
+        cholesky = None
+    if cholesky is not None:
+        factor = cholesky(A)
+        return factor
+    # A is SPD: no pivoting is needed, and a symmetric fill-reducing ordering on A + A^T
+    # gives about half the fill of the default COLAMD ordering.
+    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options=dict(SymmetricMode=True))
+    return lu.solve
+
+
+class NJFModel(AnimationModel):
+    """NJF deformation of a fixed triangle mesh.
+
+    vertices [N, 3], faces [M, 3]: the rest mesh (one connected component, no zero-area faces;
+    see :func:`md_classic.models.prepare.prepare_mesh`). float32 input is accepted; all
+    computation is float64.
+
+    Per-frame parameters (P = 9M + 9): [jacobians (M*9, row-major per face), rotation (3),
+    translation (3), centre (3)]; ``p_init`` = identity Jacobians and zeros.
+
+    Attributes besides the AnimationModel ones: ``face_areas`` [M], ``n_factorizations``
+    (stays 1), ``n_solves`` (number of multi-RHS solves with the stored factor, forward and
+    adjoint).
+    """
+
+    name = "njf"
+    jacobian_group = "jacobians"
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        V, F = check_mesh_arrays(vertices, faces)
+        hint = "; clean it with md_classic.models.prepare.prepare_mesh first"
+        bad = zero_area_faces(V, F)
+        if bad.any():
+            raise InputError(None, f"mesh has {int(bad.sum())} zero-area (degenerate) faces"
+                                   + hint)
+        n_comp, _ = vertex_components(V.shape[0], F)
+        if n_comp != 1:
+            raise InputError(None, f"mesh is not one connected component ({n_comp} components, "
+                                   f"counting unreferenced vertices)" + hint)
+        N, M = V.shape[0], F.shape[0]
+        self.rest_vertices = V.copy()
+        self.faces = F.astype(np.int32)
+        self.rest_mean = V.mean(axis=0)
+        self.face_areas = igl.doublearea(V, F) / 2.0
+
+        # igl.grad stacks rows dimension-major (row d*M + i); reorder face-major (row 3i + d)
+        # so that G @ Phi [N, 3] reshapes to [M, 3 (d), 3 (k)] = transposed per-face Jacobians.
+        G = igl.grad(V, F).tocsr()
+        perm = (np.arange(3)[None, :] * M + np.arange(M)[:, None]).ravel()
+        self._G = G[perm].tocsr()  # [3M, N]
+        self._w = np.repeat(self.face_areas, 3)  # [3M] area weight of each gradient row
+        self._GtA = (self._G.T @ sp.diags(self._w)).tocsr()  # [N, 3M]
+        lap = (self._GtA @ self._G).tocsc()  # [N, N], cotangent Laplacian
+        # Pin vertex 0 (Phi_0 = 0). The right-hand side always sums to zero (G 1 = 0), so the
+        # dropped equation holds automatically and the reduced system is SPD.
+        self._solve_reduced = _factorize(lap[1:, 1:].tocsc())
+        self.n_factorizations = 1
+        self.n_solves = 0
+        self._cache = None  # (jacobian block, Poisson vertices) of the last forward pass
+
+        n_jac = 9 * M
+        self.groups = [
+            ParamGroup("jacobians", 0, n_jac, fidelity=False),
+            ParamGroup("rotation", n_jac, n_jac + 3),
+            ParamGroup("translation", n_jac + 3, n_jac + 6),
+            ParamGroup("center", n_jac + 6, n_jac + 9),
+        ]
+        self.p_init = np.concatenate([np.tile(np.eye(3).ravel(), M), np.zeros(9)])
+
+    # -- linear algebra -------------------------------------------------------------------
+
+    def _solve(self, b: np.ndarray) -> np.ndarray:
+        """Solve L x = b with x_0 = 0: b [N, K] -> x [N, K]."""
+        x = np.zeros_like(b)
+        x[1:] = self._solve_reduced(np.ascontiguousarray(b[1:]))
+        self.n_solves += 1
+        return x
+
+    # -- Poisson stage --------------------------------------------------------------------
+
+    def poisson_vertices(self, J: np.ndarray) -> np.ndarray:
+        """Per-face Jacobians J [L, M, 3, 3] -> vertices [L, N, 3] (all frames in one solve)."""
+        J = np.asarray(J, dtype=np.float64)
+        L, M, N = J.shape[0], self.faces.shape[0], self.rest_vertices.shape[0]
+        if J.shape != (L, M, 3, 3):
+            raise ValueError(f"expected Jacobians [L, {M}, 3, 3], got {J.shape}")
+        # Target gradients in G's layout: row 3i + d, column 3l + k holds J[l, i, k, d].
+        field = J.transpose(1, 3, 0, 2).reshape(3 * M, 3 * L)
+        phi = self._solve(self._GtA @ field)  # [N, 3L]
+        phi -= phi.mean(axis=0)
+        return phi.reshape(N, L, 3).transpose(1, 0, 2) + self.rest_mean
+
+    def poisson_vertices_vjp(self, J: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(J [L, M, 3, 3], dLoss/dvertices [L, N, 3]) -> dLoss/dJ [L, M, 3, 3].
+
+        The map is affine in J, so J only supplies the shape.
+        """
+        g = np.asarray(g, dtype=np.float64)
+        L, M, N = g.shape[0], self.faces.shape[0], self.rest_vertices.shape[0]
+        if g.shape != (L, N, 3) or np.shape(J)[0] != L:
+            raise ValueError(f"expected g [L, {N}, 3] matching J, got {g.shape}")
+        # Adjoint of (re-centre o pinned solve o G^T A): centre, same solve (L symmetric), A G.
+        gc = g - g.mean(axis=1, keepdims=True)
+        y = self._solve(np.ascontiguousarray(gc.transpose(1, 0, 2).reshape(N, 3 * L)))
+        g_field = self._w[:, None] * (self._G @ y)  # [3M, 3L]
+        return g_field.reshape(M, 3, L, 3).transpose(2, 0, 3, 1)
+
+    # -- full model -----------------------------------------------------------------------
+
+    def _split(self, params: np.ndarray):
+        """params [L, P] -> (J [L, M, 3, 3], rot, trans, center [L, 3])."""
+        p = np.asarray(params, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != self.n_params:
+            raise ValueError(f"expected params [L, {self.n_params}], got {p.shape}")
+        n_jac = 9 * self.faces.shape[0]
+        J = p[:, :n_jac].reshape(p.shape[0], -1, 3, 3)
+        return J, p[:, n_jac:n_jac + 3], p[:, n_jac + 3:n_jac + 6], p[:, n_jac + 6:n_jac + 9]
+
+    def _poisson_cached(self, J: np.ndarray) -> np.ndarray:
+        # The optimiser calls vertices(p) and then vertices_vjp(p, g) with the same p; the VJP
+        # needs the Poisson output again, so keep the last one instead of solving twice.
+        if self._cache is not None and np.array_equal(self._cache[0], J):
+            return self._cache[1]
+        u = self.poisson_vertices(J)
+        self._cache = (J.copy(), u)
+        return u
+
+    def vertices(self, params: np.ndarray) -> np.ndarray:
+        """params [L, P] -> posed vertices [L, N, 3]."""
+        J, rot, trans, center = self._split(params)
+        u = self._poisson_cached(J)
+        return rigid_transform(u, rot, trans, center)
+
+    def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
+        """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
+        J, rot, trans, center = self._split(params)
+        u = self._poisson_cached(J)
+        g_u, g_rot, g_trans, g_center = rigid_transform_vjp(u, rot, trans, center, g_vertices)
+        g_J = self.poisson_vertices_vjp(J, g_u)
+        L = J.shape[0]
+        return np.concatenate([g_J.reshape(L, -1), g_rot, g_trans, g_center], axis=1)

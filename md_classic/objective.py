@@ -1,0 +1,189 @@
+"""The reference (torch) objective with its analytic gradient.
+
+``L = L_render + L_depth + L_smooth + L_fidelity (+ L_jacobian for NJF)`` over a window of
+frames, exactly as ``../shared/docs/REFERENCE.md`` states. Evaluation is split in two so the
+optimiser can handle the hard rasteriser:
+
+* :meth:`ReferenceObjective.cast` ray-casts the posed meshes and fixes, per frame, which face
+  each pixel sees (a :class:`FrameCast`), plus everything that depends on the face ids only;
+* :meth:`ReferenceObjective.value_and_grad` evaluates the objective for given face ids: the
+  barycentrics are recomputed from the fixed rays and the moved vertices (the gradient a hard
+  rasteriser gives). Called without casts it casts at ``params`` first, which is the exact
+  objective.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import losses
+from .camera import Camera, pixel_rays
+from .losses import LossWeights
+from .models.base import AnimationModel
+from .raycast import cast_face_ids, ray_barycentrics, ray_barycentrics_vjp
+from .render import EPS, face_gram, foreground_cosine, foreground_cosine_vjp, pixel_target_dots
+from .reproject import ReferenceFeatures
+
+
+@dataclass
+class FrameCast:
+    """Face ids of one frame's ray cast and the per-pixel constants that depend on them only.
+
+    pixels: [F] flat indices of foreground pixels; faces: [F] global face index hit;
+    tri: [F, 3] vertex indices of the hit faces; s: [F, 3] vertex-feature . target dots;
+    gram: [F, 3, 3] Gram matrices of the hit faces; background_sum: sum of (1 - cos) over the
+    frame's background pixels (constant for these face ids).
+    """
+
+    pixels: np.ndarray
+    faces: np.ndarray
+    tri: np.ndarray
+    s: np.ndarray
+    gram: np.ndarray
+    background_sum: float
+
+
+def unit_features(frame: np.ndarray) -> np.ndarray:
+    """[A, h, w] feature frame -> [h*w, A] float32 unit-length pixel vectors (zeros stay zero)."""
+    A = frame.shape[0]
+    x = np.asarray(frame, dtype=np.float32).reshape(A, -1).T
+    n = np.linalg.norm(x, axis=1, keepdims=True)
+    return x / np.maximum(n, EPS)
+
+
+class ReferenceObjective:
+    """The torch implementation's objective for one mesh, camera and feature video.
+
+    model: the animation model (fitting frame); camera: the camera at the *feature* resolution
+    (h, w); features: [L, A, h, w] raw feature video (float16/32, may be memory-mapped);
+    reference: the :class:`ReferenceFeatures` from the reference frame; weights: loss weights.
+    """
+
+    def __init__(self, model: AnimationModel, camera: Camera, features: np.ndarray,
+                 reference: ReferenceFeatures, reference_frame: int = 0,
+                 weights: LossWeights | None = None, backend: str = "open3d"):
+        self.model = model
+        self.camera = camera
+        self.features = features
+        self.reference = reference
+        self.reference_frame = int(reference_frame)
+        self.weights = weights or LossWeights()
+        self.backend = backend
+        self.n_frames, self.n_channels, self.h, self.w = features.shape
+        self.faces = np.asarray(model.faces, dtype=np.int64)
+        self.render_faces = reference.render_faces
+        self.origin, self.dirs = pixel_rays(camera)
+        self.gram = face_gram(reference.vertex_features, self.faces[self.render_faces])
+        bg = reference.background.reshape(-1, self.n_channels)
+        bg_unit = bg / np.maximum(np.linalg.norm(bg, axis=1, keepdims=True), EPS)
+        # 1 - cos(background, target) per frame and pixel, one pass over the features.
+        self.background_distance = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
+        for l in range(self.n_frames):
+            t = unit_features(features[l])
+            self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t, dtype=np.float64)
+        rest = model.vertices(model.p_init[None])[0]
+        z0 = rest @ camera.R[2] + camera.t[2]
+        self.reference_delta = z0.mean() - z0
+        self.n_evaluations = 0
+        self.n_casts = 0
+
+    # ------------------------------------------------------------------ face ids
+
+    def cast_frame(self, vertices: np.ndarray, frame: int) -> FrameCast:
+        """Ray-cast the rendered faces of one posed mesh [N, 3] and fix the face ids."""
+        ids = cast_face_ids(vertices, self.faces[self.render_faces], self.camera, self.backend).ravel()
+        pixels = np.flatnonzero(ids >= 0)
+        local = ids[pixels]
+        faces = self.render_faces[local]
+        tri = self.faces[faces]
+        frame_feats = np.asarray(self.features[frame]).reshape(self.n_channels, -1)
+        t = frame_feats[:, pixels].T.astype(np.float32)
+        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), EPS)
+        s = pixel_target_dots(self.reference.vertex_features, tri, t)
+        bd = self.background_distance[frame]
+        self.n_casts += 1
+        return FrameCast(pixels, faces, tri, s, self.gram[local], float(bd.sum() - bd[pixels].sum()))
+
+    def cast(self, params: np.ndarray, frames=None) -> dict[int, FrameCast]:
+        """Face ids for each frame in ``frames`` (default all) at per-frame params [L, P]."""
+        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
+        V = self.model.vertices(params[frames])
+        return {int(l): self.cast_frame(V[i], int(l)) for i, l in enumerate(frames)}
+
+    # ------------------------------------------------------------------ objective
+
+    def value_and_grad(self, params: np.ndarray, casts: dict[int, FrameCast] | None = None,
+                       frames=None, grad: bool = True):
+        """Objective over the window ``frames`` (contiguous, default all) at params [L, P].
+
+        casts: frozen face ids per frame (``None``: cast at ``params``, the exact objective).
+        Returns (value, gradient [L, P] (zero outside the window) or None, terms dict).
+        """
+        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
+        P = params[frames]
+        Lw = len(frames)
+        V = self.model.vertices(P)  # [Lw, N, 3]
+        if casts is None:
+            casts = {int(l): self.cast_frame(V[i], int(l)) for i, l in enumerate(frames)}
+        wt = self.weights
+        gV = np.zeros_like(V) if grad else None
+        norm = wt.render / (Lw * self.h * self.w)
+        render_sum = 0.0
+        for i, l in enumerate(frames):
+            c = casts[int(l)]
+            if len(c.pixels) == 0:
+                render_sum += c.background_sum
+                continue
+            tri = V[i][c.tri]
+            d = self.dirs[c.pixels]
+            lam = ray_barycentrics(self.origin, d, tri)
+            cos = foreground_cosine(lam, c.s, c.gram)
+            render_sum += float(np.sum(1.0 - cos)) + c.background_sum
+            if grad:
+                g_lam = foreground_cosine_vjp(lam, c.s, c.gram, np.full(len(cos), -norm))
+                g_tri = ray_barycentrics_vjp(self.origin, d, tri, g_lam)
+                for k in range(3):
+                    gV[i, :, k] += np.bincount(c.tri.ravel(), weights=g_tri[:, :, k].ravel(),
+                                               minlength=V.shape[1])
+        terms = {"render": norm * render_sum}
+        z = V @ self.camera.R[2] + self.camera.t[2]  # [Lw, N] view depth
+        terms["depth"] = losses.depth_loss(z, self.reference_delta, wt.depth)
+        groups = self.model.groups
+        terms["smooth"] = losses.smoothness_loss(P, groups, wt.smooth)
+        terms["fidelity"] = losses.fidelity_loss(P, groups, wt.fidelity)
+        jg = self.model.jacobian_group
+        if jg is not None:
+            terms["jacobian"] = losses.jacobian_loss(P, self.model.group(jg), wt.jacobian)
+        value = float(sum(terms.values()))
+        self.n_evaluations += 1
+        if not grad:
+            return value, None, terms
+        gz = losses.depth_loss_vjp(z, self.reference_delta, wt.depth)
+        gV += gz[..., None] * self.camera.R[2]
+        gP = self.model.vertices_vjp(P, gV)
+        gP += losses.smoothness_loss_vjp(P, groups, wt.smooth)
+        gP += losses.fidelity_loss_vjp(P, groups, wt.fidelity)
+        if jg is not None:
+            gP += losses.jacobian_loss_vjp(P, self.model.group(jg), wt.jacobian)
+        G = np.zeros_like(params, dtype=np.float64)
+        G[frames] = gP
+        return value, G, terms
+
+    def value(self, params: np.ndarray, frames=None) -> tuple[float, dict]:
+        """The exact objective (casts at ``params``) over ``frames``: (value, terms)."""
+        v, _, terms = self.value_and_grad(params, None, frames, grad=False)
+        return v, terms
+
+    def fit_error(self, params: np.ndarray) -> np.ndarray:
+        """[L] mean ``1 - cos`` over each frame's rendered foreground at params [L, P]."""
+        V = self.model.vertices(params)
+        out = np.zeros(self.n_frames)
+        for l in range(self.n_frames):
+            c = self.cast_frame(V[l], l)
+            if len(c.pixels):
+                lam = ray_barycentrics(self.origin, self.dirs[c.pixels], V[l][c.tri])
+                out[l] = float(np.mean(1.0 - foreground_cosine(lam, c.s, c.gram)))
+            else:
+                out[l] = np.nan
+        return out

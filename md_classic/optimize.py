@@ -1,0 +1,150 @@
+"""L-BFGS over the temporal basis with frozen face ids and re-casts (the optimiser driver).
+
+With a hard rasteriser the objective is a staircase in the per-pixel face ids and the
+barycentric-only gradient does not see the steps, so a line search on the exact objective
+stalls within a few iterations (measured in REFERENCE.md). Instead each *inner* L-BFGS run
+minimises the smooth surrogate with the face ids frozen at its start; between runs the meshes
+are re-cast and the *exact* objective decides: the step is kept if the exact value went down,
+otherwise it is halved towards the last accepted point a few times, then the stage ends.
+
+The torch code's curriculum (the optimised frame window grows from the reference frame by
+one frame at evenly spaced iterations) becomes a few stages of growing windows.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from .basis import expand, expand_vjp
+from .objective import ReferenceObjective
+from .progress import Progress
+
+
+@dataclass
+class OptimizeOptions:
+    """Driver settings. ``n_stages``: curriculum stages (windows); ``inner_iterations``: L-BFGS
+    iterations per frozen-face-id solve; ``max_recasts``: inner solves per stage;
+    ``rtol``: a stage stops once a re-cast improves the exact window objective by less."""
+
+    n_stages: int = 4
+    inner_iterations: int = 15
+    max_recasts: int = 6
+    rtol: float = 1e-4
+    backtracks: int = 2
+    time_limit: float | None = None
+
+
+@dataclass
+class OptimizeResult:
+    """Best coefficients found and the run's record (scipy.optimize.OptimizeResult-like)."""
+
+    coeffs: np.ndarray
+    params: np.ndarray
+    fun: float
+    terms: dict
+    n_evaluations: int
+    n_casts: int
+    history: list = field(default_factory=list)
+    stages: list = field(default_factory=list)
+    interrupted: bool = False
+    message: str = ""
+
+
+def curriculum_windows(n_frames: int, reference_frame: int, n_stages: int) -> list[np.ndarray]:
+    """Growing contiguous frame windows, the last covering all frames.
+
+    As in the torch code the window first grows forward from the reference frame to the last
+    frame, then backward to frame 0.
+    """
+    order = list(range(reference_frame + 1, n_frames)) + list(range(reference_frame - 1, -1, -1))
+    n_stages = max(1, min(n_stages, len(order))) if order else 1
+    out = []
+    for s in range(1, n_stages + 1):
+        k = int(round(len(order) * s / n_stages))
+        idx = sorted([reference_frame] + order[:k])
+        out.append(np.arange(idx[0], idx[-1] + 1))
+    return out
+
+
+def minimize_frozen(objective: ReferenceObjective, basis: np.ndarray,
+                    options: OptimizeOptions | None = None, progress: bool = True) -> OptimizeResult:
+    """Minimise the reference objective over basis coefficients [K, P] starting from zero."""
+    opt = options or OptimizeOptions()
+    model = objective.model
+    p_init = model.p_init.astype(np.float64)
+    K, P = basis.shape[1], p_init.shape[0]
+    L = objective.n_frames
+    t0 = time.perf_counter()
+    windows = curriculum_windows(L, objective.reference_frame, opt.n_stages) if K else []
+    bar = Progress(total=max(1, len(windows) * opt.max_recasts), enabled=progress)
+
+    def params_of(c):
+        return expand(basis, c, p_init)
+
+    coeffs = np.zeros((K, P))
+    best_val, best_terms = objective.value(params_of(coeffs))
+    best = coeffs.copy()
+    history = [{"time": 0.0, "evaluations": objective.n_evaluations, "loss": best_val, "stage": 0}]
+    stages = []
+    interrupted = False
+    message = "converged"
+    done = 0
+    try:
+        for si, win in enumerate(windows, 1):
+            cur = coeffs
+            cur_val, _ = objective.value(params_of(cur), frames=win)
+            stage_t = time.perf_counter()
+            n_inner = 0
+            for r in range(opt.max_recasts):
+                if opt.time_limit is not None and time.perf_counter() - t0 > opt.time_limit:
+                    message = "time limit reached"
+                    break
+                casts = objective.cast(params_of(cur), win)
+
+                def fun(x, casts=casts):
+                    c = x.reshape(K, P)
+                    v, g, _ = objective.value_and_grad(params_of(c), casts, win)
+                    return v, expand_vjp(basis, g).ravel()
+
+                res = minimize(fun, cur.ravel(), jac=True, method="L-BFGS-B",
+                               options={"maxiter": opt.inner_iterations, "maxcor": 10})
+                n_inner += 1
+                cand = res.x.reshape(K, P)
+                cand_val, _ = objective.value(params_of(cand), frames=win)
+                step = cand - cur
+                tries = 0
+                while cand_val >= cur_val and tries < opt.backtracks:
+                    step *= 0.5
+                    cand = cur + step
+                    cand_val, _ = objective.value(params_of(cand), frames=win)
+                    tries += 1
+                done += 1
+                improved = cand_val < cur_val
+                if improved:
+                    rel = (cur_val - cand_val) / max(abs(cur_val), 1e-12)
+                    cur, cur_val = cand, cand_val
+                    coeffs = cur
+                    full, terms = objective.value(params_of(cur))
+                    if full < best_val:
+                        best_val, best_terms, best = full, terms, cur.copy()
+                    history.append({"time": time.perf_counter() - t0,
+                                    "evaluations": objective.n_evaluations, "loss": full, "stage": si})
+                bar.update(done, stage=f"stage {si}/{len(windows)} frames {win[0]}-{win[-1]}",
+                           loss=cur_val, best=best_val)
+                if not improved or rel < opt.rtol:
+                    break
+            stages.append({"stage": si, "frames": [int(win[0]), int(win[-1])], "inner_solves": n_inner,
+                           "window_loss": cur_val, "seconds": time.perf_counter() - stage_t})
+            done = si * opt.max_recasts
+            bar.update(done, stage=f"stage {si}/{len(windows)} done", loss=cur_val, best=best_val, force=True)
+            if message == "time limit reached":
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+        message = "interrupted; best result so far kept"
+    bar.close()
+    return OptimizeResult(best, params_of(best), best_val, best_terms, objective.n_evaluations,
+                          objective.n_casts, history, stages, interrupted, message)

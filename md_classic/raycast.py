@@ -1,0 +1,153 @@
+"""Ray-cast face buffers (the hard rasteriser) and the barycentrics' analytic derivative.
+
+One ray per pixel centre (:func:`md_classic.camera.pixel_rays`) is cast with Embree, through
+open3d's ``RaycastingScene`` (default: it builds a scene from numpy in one call, ~3x faster
+than embreex's per-element build here; see ``benchmarks/raycast.py``) or embreex. Embree only
+tells us *which* face a ray hits. The barycentrics are then recomputed from the fixed ray and
+the triangle's vertices by triple products, which is both exact and differentiable: for a ray
+``o + s d`` and triangle (a, b, c), with p_i = v_i - o,
+
+    w_a = d . (p_b x p_c),  w_b = d . (p_c x p_a),  w_c = d . (p_a x p_b),  lambda = w / sum(w).
+
+Holding the hit face fixed and moving the vertices, these are the barycentric coordinates of
+the point where the same ray meets the moved triangle's plane, as a hard rasteriser with
+``blur_radius = 0`` differentiates them (gradients through barycentrics only).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera, pixel_rays
+
+BACKENDS = ("open3d", "embreex")
+
+
+@dataclass
+class FaceBuffer:
+    """Per-pixel result of a ray cast (PyTorch3D's ``Fragments`` with one face per pixel).
+
+    face_id: [H, W] int32 index into the ``faces`` array that was cast, -1 where no face is hit.
+    bary: [H, W, 3] float32 barycentric weights of the hit face's three vertices (0 on misses).
+    depth: [H, W] float32 view-space depth of the hit (inf on misses).
+    """
+
+    face_id: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        """[H, W] bool, True on pixels covered by the mesh."""
+        return self.face_id >= 0
+
+    @property
+    def pixels(self) -> np.ndarray:
+        """[F] int64 flat (row-major) indices of the covered pixels."""
+        return np.flatnonzero(self.face_id.ravel() >= 0)
+
+
+def _cast_open3d(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dirs: np.ndarray):
+    from ._open3d import o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(tris_v, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+    rays = np.empty((len(dirs), 6), dtype=np.float32)
+    rays[:, :3] = origin
+    rays[:, 3:] = dirs
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    ids = hit["primitive_ids"].numpy().astype(np.int64)
+    ids[ids == np.iinfo(np.uint32).max] = -1
+    ids[~np.isfinite(hit["t_hit"].numpy())] = -1
+    return ids
+
+
+def _cast_embreex(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dirs: np.ndarray):
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene, np.ascontiguousarray(tris_v[faces], dtype=np.float32))
+    origins = np.ascontiguousarray(np.broadcast_to(origin, dirs.shape), dtype=np.float32)
+    ids = scene.run(origins, np.ascontiguousarray(dirs, dtype=np.float32))
+    return np.asarray(ids, dtype=np.int64)
+
+
+def cast_face_ids(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
+                  backend: str = "open3d") -> np.ndarray:
+    """Index of the nearest face hit by each pixel's ray: [H, W] int32, -1 on misses.
+
+    vertices: [N, 3] world positions; faces: [M, 3] vertex indices (the faces that may be hit).
+    No back-face culling.
+    """
+    H, W = camera.image_size
+    if len(faces) == 0:
+        return np.full((H, W), -1, dtype=np.int32)
+    origin, dirs = pixel_rays(camera)
+    if backend == "open3d":
+        ids = _cast_open3d(vertices, faces, origin, dirs)
+    elif backend == "embreex":
+        ids = _cast_embreex(vertices, faces, origin, dirs)
+    else:
+        raise ValueError(f"unknown ray-cast backend {backend!r}; choose from {BACKENDS}")
+    return ids.reshape(H, W).astype(np.int32)
+
+
+def ray_barycentrics(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Barycentrics of ray/plane intersections.
+
+    origin: [3]; dirs: [F, 3] ray directions; tri: [F, 3, 3] triangle vertices (a, b, c) per ray.
+    Returns [F, 3], summing to 1; inside the triangle all are >= 0.
+    """
+    p = tri - origin
+    pa, pb, pc = p[:, 0], p[:, 1], p[:, 2]
+    w = np.stack([np.einsum("fi,fi->f", dirs, np.cross(pb, pc)),
+                  np.einsum("fi,fi->f", dirs, np.cross(pc, pa)),
+                  np.einsum("fi,fi->f", dirs, np.cross(pa, pb))], axis=1)
+    return w / w.sum(axis=1, keepdims=True)
+
+
+def ray_barycentrics_vjp(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray,
+                         g_bary: np.ndarray) -> np.ndarray:
+    """VJP of :func:`ray_barycentrics` w.r.t. ``tri``: g_bary [F, 3] -> g_tri [F, 3, 3]."""
+    p = tri - origin
+    pa, pb, pc = p[:, 0], p[:, 1], p[:, 2]
+    d = dirs
+    w = np.stack([np.einsum("fi,fi->f", d, np.cross(pb, pc)),
+                  np.einsum("fi,fi->f", d, np.cross(pc, pa)),
+                  np.einsum("fi,fi->f", d, np.cross(pa, pb))], axis=1)
+    S = w.sum(axis=1, keepdims=True)
+    lam = w / S
+    # lambda = w / S  =>  dL/dw_j = (g_j - g . lambda) / S
+    gw = (g_bary - np.sum(g_bary * lam, axis=1, keepdims=True)) / S
+    ga, gb, gc = gw[:, 0:1], gw[:, 1:2], gw[:, 2:3]
+    # d/dp of d . (p x q) is q x d for p and d x p for q
+    g_tri = np.empty_like(p)
+    g_tri[:, 0] = gb * np.cross(d, pc) + gc * np.cross(pb, d)
+    g_tri[:, 1] = ga * np.cross(pc, d) + gc * np.cross(d, pa)
+    g_tri[:, 2] = ga * np.cross(d, pb) + gb * np.cross(pa, d)
+    return g_tri
+
+
+def cast_face_buffer(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
+                     backend: str = "open3d") -> FaceBuffer:
+    """Ray-cast ``faces`` of the mesh at ``camera.image_size``: face ids, barycentrics, depth.
+
+    vertices: [N, 3]; faces: [M, 3]. ``face_id`` indexes ``faces``.
+    """
+    face_id = cast_face_ids(vertices, faces, camera, backend)
+    H, W = camera.image_size
+    bary = np.zeros((H * W, 3), dtype=np.float32)
+    depth = np.full(H * W, np.inf, dtype=np.float32)
+    pix = np.flatnonzero(face_id.ravel() >= 0)
+    if len(pix):
+        origin, dirs = pixel_rays(camera)
+        tri = np.asarray(vertices, dtype=np.float64)[faces[face_id.ravel()[pix]]]
+        lam = ray_barycentrics(origin, dirs[pix], tri)
+        bary[pix] = lam
+        # The hit point is sum(lambda_i v_i); its view depth is linear in the vertices' depths.
+        z = tri @ camera.R[2] + camera.t[2]
+        depth[pix] = np.sum(lam * z, axis=1)
+    return FaceBuffer(face_id, bary.reshape(H, W, 3), depth.reshape(H, W))

@@ -1,0 +1,176 @@
+"""Feature reprojection from the reference frame (done once per fit), as the torch code does.
+
+1. Ray-cast the initial mesh at the *video* resolution; visible faces own at least one pixel,
+   visible vertices are the vertices of visible faces.
+2. Each visible vertex takes the bilinear sample of the reference frame's unit-normalised
+   feature map at its projection (torch: ``grid_sample(align_corners=True)`` at
+   ``(screen - 0.5) / (size - 1)``, zero padding); invisible vertices get zeros.
+3. Only faces whose three vertices are visible are rendered during the fit.
+4. The background map is the reference features upsampled to the video resolution, the mesh's
+   footprint filled with the scalar mean (over all pixels and channels) of the upsampled map,
+   resized back to the feature resolution (torchvision ``Resize``: bilinear, antialiased).
+   We compute it without materialising the [H, W, A] video-resolution map.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .camera import Camera, project
+from .raycast import cast_face_ids
+
+
+@dataclass
+class ReferenceFeatures:
+    """What the fit renders, fixed after the reference frame.
+
+    vertex_features: [N, A] float32, zero for invisible vertices.
+    visible_vertices: [N] bool; visible_faces: [M] bool (own a video pixel).
+    render_faces: [K] int64 indices of the faces rendered during the fit (all 3 vertices visible).
+    background: [h, w, A] float32 background feature map B_A.
+    footprint: [H, W] bool, the reference mesh's footprint at video resolution.
+    """
+
+    vertex_features: np.ndarray
+    visible_vertices: np.ndarray
+    visible_faces: np.ndarray
+    render_faces: np.ndarray
+    background: np.ndarray
+    footprint: np.ndarray
+
+
+def resize_matrix(n_in: int, n_out: int) -> sp.csr_matrix:
+    """[n_out, n_in] 1-D bilinear resampling with antialiasing (PIL / torchvision semantics).
+
+    Output sample i sits at ``(i + 0.5) * n_in / n_out`` in input pixel units; the triangle
+    filter is widened by the scale factor when downsampling, and weights are renormalised at the
+    borders (which makes upsampling equal to ``align_corners=False`` bilinear with edge clamp).
+    """
+    scale = n_in / n_out
+    support = max(scale, 1.0)
+    rows, cols, vals = [], [], []
+    for i in range(n_out):
+        center = (i + 0.5) * scale
+        lo = max(int(np.floor(center - support)), 0)
+        hi = min(int(np.ceil(center + support)), n_in)
+        j = np.arange(lo, hi)
+        w = np.clip(1.0 - np.abs((j + 0.5 - center) / support), 0.0, None)
+        keep = w > 0
+        j, w = j[keep], w[keep]
+        rows.extend([i] * len(j))
+        cols.extend(j.tolist())
+        vals.extend((w / w.sum()).tolist())
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n_out, n_in))
+
+
+def sample_bilinear_align_corners(feature_map: np.ndarray, uv: np.ndarray,
+                                  video_size: tuple[int, int]) -> np.ndarray:
+    """torch ``grid_sample(mode='bilinear', align_corners=True, padding_mode='zeros')``.
+
+    feature_map: [h, w, A]; uv: [n, 2] pixel coordinates in the video image (centres at +0.5);
+    video_size: (H, W). The grid coordinate ``(uv - 0.5) / (size - 1)`` in [0, 1] maps to feature
+    pixel index ``g * (w - 1)``. Taps outside the map contribute zero. Returns [n, A].
+    """
+    h, w, A = feature_map.shape
+    H, W = video_size
+    x = (uv[:, 0] - 0.5) / (W - 1) * (w - 1)
+    y = (uv[:, 1] - 0.5) / (H - 1) * (h - 1)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    out = np.zeros((len(uv), A), dtype=np.float64)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            yy, xx = y0 + dy, x0 + dx
+            ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+            out[ok] += (wy * wx)[ok, None] * feature_map[yy[ok], xx[ok]]
+    return out.astype(np.float32)
+
+
+def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    """Background map B_A: [h, w, A] from the reference features [h, w, A] and footprint [H, W].
+
+    Equal to resize_down(fill(resize_up(reference), footprint, mean)) with the separable resize
+    matrices of :func:`resize_matrix`, computed as resize_down(resize_up(ref)) minus the
+    correction on the footprint pixels, so the [H, W, A] map is never built.
+    """
+    h, w, A = reference.shape
+    H, W = footprint.shape
+    Uh, Uw = resize_matrix(h, H), resize_matrix(w, W)  # [H, h], [W, w]
+    Dh, Dw = resize_matrix(H, h), resize_matrix(W, w)  # [h, H], [w, W]
+    ref = reference.astype(np.float64)
+    # Scalar mean of the upsampled map over all pixels and channels.
+    ch = np.asarray(Uh.sum(axis=0)).ravel() / H  # [h]
+    cw = np.asarray(Uw.sum(axis=0)).ravel() / W  # [w]
+    mean = float(np.einsum("i,ija,j->", ch, ref, cw) / A)
+    # Without filling: (Dh Uh) ref (Dw Uw)^T per channel.
+    Ph, Pw = (Dh @ Uh).toarray(), (Dw @ Uw).toarray()  # [h, h], [w, w]
+    out = np.einsum("ij,jka,lk->ila", Ph, ref, Pw).reshape(h * w, A)
+    ys, xs = np.nonzero(footprint)
+    if len(ys):
+        up_h, up_w = _taps(Uh), _taps(Uw)          # footprint pixel -> its upsampling taps
+        dn_h, dn_w = _taps(Dh.T.tocsr()), _taps(Dw.T.tocsr())  # video pixel -> output taps
+        chunk = 16384
+        for s in range(0, len(ys), chunk):
+            y, x = ys[s:s + chunk], xs[s:s + chunk]
+            n = len(y)
+            up = np.zeros((n, A))
+            for jh, wh in up_h:
+                for jw, ww in up_w:
+                    up += (wh[y] * ww[x])[:, None] * ref[jh[y], jw[x]]
+            # Filling replaces the upsampled value by the mean: subtract the difference's
+            # contribution to every output pixel the footprint pixel is averaged into.
+            rows, cols, vals = [], [], []
+            for ih, vh in dn_h:
+                for iw, vw in dn_w:
+                    v = vh[y] * vw[x]
+                    keep = v != 0
+                    rows.append((ih[y] * w + iw[x])[keep])
+                    cols.append(np.flatnonzero(keep))
+                    vals.append(v[keep])
+            S = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=(h * w, n))
+            out -= S @ (up - mean)
+    return out.reshape(h, w, A).astype(np.float32)
+
+
+def _taps(S: sp.csr_matrix) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Row-wise non-zeros of a sparse matrix as [(column index [n_rows], weight [n_rows])] per
+    tap slot, padded with weight 0 (resize matrices have a few taps per row)."""
+    S = S.tocsr()
+    counts = np.diff(S.indptr)
+    out = []
+    for t in range(int(counts.max(initial=0))):
+        idx = np.zeros(S.shape[0], dtype=np.int64)
+        wt = np.zeros(S.shape[0])
+        has = counts > t
+        pos = S.indptr[:-1][has] + t
+        idx[has] = S.indices[pos]
+        wt[has] = S.data[pos]
+        out.append((idx, wt))
+    return out
+
+
+def reproject_reference(vertices: np.ndarray, faces: np.ndarray, reference: np.ndarray,
+                        video_camera: Camera, backend: str = "open3d") -> ReferenceFeatures:
+    """Per-vertex features, visibility and background from the reference frame.
+
+    vertices: [N, 3] mesh in p_init (fitting frame); faces: [M, 3];
+    reference: [h, w, A] unit-normalised reference-frame features;
+    video_camera: the camera at video resolution (H, W).
+    """
+    N, M = len(vertices), len(faces)
+    ids = cast_face_ids(vertices, faces, video_camera, backend)
+    footprint = ids >= 0
+    visible_faces = np.zeros(M, dtype=bool)
+    visible_faces[np.unique(ids[footprint])] = True
+    visible_vertices = np.zeros(N, dtype=bool)
+    visible_vertices[faces[visible_faces].ravel()] = True
+    uv, _ = project(np.asarray(vertices, dtype=np.float64)[visible_vertices], video_camera)
+    vertex_features = np.zeros((N, reference.shape[2]), dtype=np.float32)
+    vertex_features[visible_vertices] = sample_bilinear_align_corners(reference, uv, video_camera.image_size)
+    render_faces = np.flatnonzero(visible_vertices[faces].all(axis=1))
+    background = background_features(reference, footprint)
+    return ReferenceFeatures(vertex_features, visible_vertices, visible_faces, render_faces,
+                             background, footprint)

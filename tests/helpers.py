@@ -1,0 +1,42 @@
+"""Small generated scenes shared by the tests (no external data)."""
+from __future__ import annotations
+
+import numpy as np
+
+from md_classic.camera import Camera
+from md_classic.models.base import AnimationModel, ParamGroup
+
+
+def icosphere(subdivisions: int = 2, radius: float = 0.5):
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64)
+
+
+def front_camera(size=(24, 32), dist=2.0, f_scale=1.2) -> Camera:
+    """OpenCV camera at (0, 0, -dist) looking along +z at the origin."""
+    H, W = size
+    f = f_scale * min(H, W)
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    return Camera(K, np.eye(3), np.array([0.0, 0.0, dist]), (H, W))
+
+
+class OffsetModel(AnimationModel):
+    """Per-vertex offsets plus a translation: the simplest model with two parameter groups."""
+
+    name = "offsets"
+
+    def __init__(self, vertices, faces):
+        self.rest_vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        n = self.rest_vertices.size
+        self.p_init = np.zeros(n + 3)
+        self.groups = [ParamGroup("offsets", 0, n, fidelity=True), ParamGroup("translation", n, n + 3)]
+
+    def vertices(self, params):
+        N = len(self.rest_vertices)
+        return self.rest_vertices + params[:, :-3].reshape(-1, N, 3) + params[:, None, -3:]
+
+    def vertices_vjp(self, params, g):
+        return np.concatenate([g.reshape(len(g), -1), g.sum(axis=1)], axis=1)
