@@ -39,6 +39,15 @@ def _smooth_bump(t: np.ndarray, centre: float, width: float) -> np.ndarray:
     return np.exp(-((t - centre) / width) ** 2)
 
 
+def _radius_profile(t: np.ndarray) -> np.ndarray:
+    """Mean radius at spine parameter t in [0, 1]: belly, neck, head bulge (~0.15-0.25), round ends."""
+    base = (0.19 + 0.035 * np.sin(2.0 * np.pi * t + 0.4)
+            - 0.045 * _smooth_bump(t, 0.66, 0.07)
+            + 0.05 * _smooth_bump(t, 0.82, 0.09))
+    # (1 - |2t-1|^6)^(1/2) behaves like a hemisphere of radius ~base near t = 0 and t = 1.
+    return base * np.sqrt(np.clip(1.0 - np.abs(2.0 * t - 1.0) ** 6, 0.0, None))
+
+
 def make_creature_mesh(n_around: int = 32, n_along: int = 48) -> tuple[np.ndarray, np.ndarray]:
     """A closed worm-like creature along +Y: tapered body, neck, head bulge and a nose.
 
@@ -52,17 +61,12 @@ def make_creature_mesh(n_around: int = 32, n_along: int = 48) -> tuple[np.ndarra
     """
     if n_around < 3 or n_along < 2:
         raise ValueError("need n_around >= 3 and n_along >= 2")
-    # Ring parameters in (0, 1): a blend of uniform and cosine spacing puts more rings near the
-    # rounded ends, where the radius changes fastest.
-    u = np.arange(1, n_along + 1) / (n_along + 1)
-    t = 0.6 * u + 0.4 * 0.5 * (1.0 - np.cos(np.pi * u))
-
-    # Radius profile: thicker belly low down, a neck, a head bulge near the top (~0.15-0.25).
-    base = (0.19 + 0.035 * np.sin(2.0 * np.pi * t + 0.4)
-            - 0.045 * _smooth_bump(t, 0.66, 0.07)
-            + 0.05 * _smooth_bump(t, 0.82, 0.09))
-    # Rounded ends: (1 - |2t-1|^6)^(1/2) behaves like a hemisphere of radius ~base near t = 0, 1.
-    radius = base * np.sqrt(np.clip(1.0 - np.abs(2.0 * t - 1.0) ** 6, 0.0, None))
+    # Ring parameters t in (0, 1), evenly spaced in arc length of the (y, radius) profile so the
+    # rounded ends get as fine rings as the body and the cap fans have short edges.
+    t_fine = np.linspace(0.0, 1.0, 4097)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(t_fine), np.diff(_radius_profile(t_fine))))])
+    t = np.interp(np.arange(1, n_along + 1) / (n_along + 1) * arc[-1], arc, t_fine)
+    radius = _radius_profile(t)
 
     theta = 2.0 * np.pi * np.arange(n_around) / n_around
     # Non-axisymmetric cross-section (so the twist is observable): slightly elliptic, a nose on

@@ -93,6 +93,15 @@ def restricted_load(fileobj: BinaryIO, allowed: Allowlist, path: str | os.PathLi
         raise InputError(path, f"corrupt or unreadable pickle: {type(e).__name__}: {e}") from None
 
 
+def _fresh_dtype(obj: Any, align: bool = False, copy: bool = True) -> np.dtype:
+    """``np.dtype`` that always copies.
+
+    Pickled dtypes are rebuilt as ``np.dtype(spec, align, copy)`` followed by ``__setstate__``;
+    with ``copy=False`` a crafted pickle could rewrite numpy's shared builtin dtypes.
+    """
+    return np.dtype(obj, bool(align), True)
+
+
 def numpy_globals() -> dict[tuple[str, str], Any]:
     """Allowlist entries that let a pickle rebuild plain numpy arrays and scalars.
 
@@ -102,7 +111,7 @@ def numpy_globals() -> dict[tuple[str, str], Any]:
     reconstruct = np.empty(0).__reduce__()[0]
     scalar = np.float64(0).__reduce__()[0]
     out: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray,
-                                       ("numpy", "dtype"): np.dtype}
+                                       ("numpy", "dtype"): _fresh_dtype}
     for core in ("numpy.core.multiarray", "numpy._core.multiarray"):
         out[(core, "_reconstruct")] = reconstruct
         out[(core, "scalar")] = scalar
@@ -127,17 +136,11 @@ _TORCH_STORAGE_DTYPES = {
     "ComplexDoubleStorage": np.dtype("c16"),
 }
 
-_TORCH_DTYPES = {
-    "float64": np.dtype("f8"), "double": np.dtype("f8"),
-    "float32": np.dtype("f4"), "float": np.dtype("f4"),
-    "float16": np.dtype("f2"), "half": np.dtype("f2"),
-    "bfloat16": np.dtype("f4"),  # what a bfloat16 tensor becomes here
-    "int64": np.dtype("i8"), "long": np.dtype("i8"),
-    "int32": np.dtype("i4"), "int": np.dtype("i4"),
-    "int16": np.dtype("i2"), "short": np.dtype("i2"),
-    "int8": np.dtype("i1"), "uint8": np.dtype("u1"), "bool": np.dtype("?"),
-    "complex64": np.dtype("c8"), "complex128": np.dtype("c16"),
-}
+# torch dtype objects (e.g. a saved ``torch.float32``) load as their names: immutable strings,
+# so a crafted pickle cannot BUILD onto shared numpy dtype objects through them.
+_TORCH_DTYPE_NAMES = ("float64", "double", "float32", "float", "float16", "half", "bfloat16",
+                      "int64", "long", "int32", "int", "int16", "short", "int8", "uint8",
+                      "bool", "complex64", "complex128")
 
 _LEGACY_MESSAGE = ("legacy torch serialization not supported; re-save with "
                    "torch.save(..., _use_new_zipfile_serialization=True)")
@@ -208,7 +211,10 @@ class _TorchZipReader:
 
     def _member_bytes(self, info: zipfile.ZipInfo) -> np.ndarray:
         if info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 0x1:
-            start = zip_member_data_offset(self._raw, info)
+            try:
+                start = zip_member_data_offset(self._raw, info)
+            except (zipfile.BadZipFile, OSError) as e:
+                raise InputError(self.path, f"corrupt torch file: {e}") from None
             end = start + info.file_size
             whole = self._whole_file()
             if end > whole.shape[0]:
@@ -216,7 +222,10 @@ class _TorchZipReader:
                                             "of the file (truncated?)")
             return whole[start:end]
         # Compressed (re-zipped by some tool): cannot be mapped, read it.
-        return np.frombuffer(self.zf.read(info), dtype=np.uint8)
+        try:
+            return np.frombuffer(self.zf.read(info), dtype=np.uint8)
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+            raise InputError(self.path, f"corrupt torch file: {e}") from None
 
     def persistent_load(self, pid: Any) -> _Storage:
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
@@ -321,8 +330,8 @@ def torch_globals(path: str) -> dict[tuple[str, str], Any]:
     }
     for name, dtype in _TORCH_STORAGE_DTYPES.items():
         allowed[("torch", name)] = _StorageType(name, dtype)
-    for name, dtype in _TORCH_DTYPES.items():
-        allowed[("torch", name)] = dtype
+    for name in _TORCH_DTYPE_NAMES:
+        allowed[("torch", name)] = name
     return allowed
 
 
@@ -343,7 +352,7 @@ def load_torch_file(path: str | os.PathLike) -> Any:
 
     Returns the saved object with every tensor replaced by a read-only array (views of a
     memory map of the file where the storage is stored uncompressed; bfloat16 -> float32)
-    and torch dtype objects replaced by numpy dtypes. Anything else in the pickle beyond
+    and torch dtype objects replaced by their names (``torch.float32`` -> ``"float32"``). Anything else in the pickle beyond
     plain containers and tensors is refused.
     """
     path = os.fspath(path)

@@ -40,7 +40,8 @@ def rigid_transform(u: np.ndarray, rot: np.ndarray, trans: np.ndarray,
     u, rot, trans, center = (np.asarray(x, dtype=np.float64) for x in (u, rot, trans, center))
     R = axis_angle_to_matrix(rot)
     c = center[:, None, :]
-    return np.einsum("lab,lnb->lna", R, u - c) + c + TRANSLATION_SCALE * trans[:, None, :]
+    # Row-vector form of R (u_n - c) for every vertex: (u - c) R^T (batched matmul).
+    return (u - c) @ np.swapaxes(R, -1, -2) + c + TRANSLATION_SCALE * trans[:, None, :]
 
 
 def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, center: np.ndarray,
@@ -52,8 +53,8 @@ def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, cente
     """
     u, rot, center, g = (np.asarray(x, dtype=np.float64) for x in (u, rot, center, g))
     R = axis_angle_to_matrix(rot)
-    g_u = np.einsum("lab,lna->lnb", R, g)  # R^T g per vertex
-    g_R = np.einsum("lna,lnb->lab", g, u - center[:, None, :])
+    g_u = g @ R  # R^T g_n per vertex, in row-vector form
+    g_R = np.swapaxes(g, -1, -2) @ (u - center[:, None, :])  # sum_n g_n (u_n - c)^T
     g_rot = axis_angle_to_matrix_vjp(rot, g_R)
     g_sum = g.sum(axis=1)
     g_trans = TRANSLATION_SCALE * g_sum
@@ -206,6 +207,11 @@ class NJFModel(AnimationModel):
         J, rot, trans, center = self._split(params)
         u = self._poisson_cached(J)
         g_u, g_rot, g_trans, g_center = rigid_transform_vjp(u, rot, trans, center, g_vertices)
-        g_J = self.poisson_vertices_vjp(J, g_u)
-        L = J.shape[0]
-        return np.concatenate([g_J.reshape(L, -1), g_rot, g_trans, g_center], axis=1)
+        L, n_jac = J.shape[0], 9 * self.faces.shape[0]
+        out = np.empty((L, self.n_params))
+        # Write the (transposed-view) Jacobian gradient straight into place: one copy, not two.
+        out[:, :n_jac].reshape(J.shape)[...] = self.poisson_vertices_vjp(J, g_u)
+        out[:, n_jac:n_jac + 3] = g_rot
+        out[:, n_jac + 3:n_jac + 6] = g_trans
+        out[:, n_jac + 6:] = g_center
+        return out

@@ -1,0 +1,59 @@
+"""The fast (Gram) render loss equals the simple path: render the image, then cosine."""
+import numpy as np
+
+from helpers import OffsetModel, front_camera, icosphere
+from md_classic.objective import ReferenceObjective, unit_features
+from md_classic.raycast import cast_face_buffer
+from md_classic.render import cosine_distance, render_features
+from md_classic.reproject import reproject_reference
+
+
+def test_fast_render_loss_equals_simple_path():
+    rng = np.random.default_rng(1)
+    V, F = icosphere(2)
+    L, A, h, w = 3, 16, 12, 16
+    cam_video = front_camera((48, 64))
+    cam = cam_video.scaled((h, w))
+    feats = rng.standard_normal((L, A, h, w)).astype(np.float32)
+    ref = unit_features(feats[0]).reshape(h, w, A)
+    R = reproject_reference(V, F, ref, cam_video)
+    model = OffsetModel(V, F)
+    obj = ReferenceObjective(model, cam, feats, R)
+    p = np.tile(model.p_init, (L, 1)) + 0.02 * rng.standard_normal((L, model.n_params))
+    _, terms = obj.value(p)
+    Vs = model.vertices(p)
+    total = 0.0
+    for l in range(L):
+        sub = F[R.render_faces]
+        buf = cast_face_buffer(Vs[l], sub, cam)
+        img = render_features(R.vertex_features, sub, buf.face_id, buf.bary.astype(np.float64), R.background)
+        target = unit_features(feats[l]).reshape(h, w, A)
+        total += cosine_distance(img, target).sum()
+    simple = 5.0 * total / (L * h * w)
+    assert abs(simple - terms["render"]) < 1e-5 * simple
+    # fit error (foreground mean) agrees with the simple path too
+    fe = obj.fit_error(p)
+    buf = cast_face_buffer(Vs[1], F[R.render_faces], cam)
+    img = render_features(R.vertex_features, F[R.render_faces], buf.face_id, buf.bary.astype(np.float64), R.background)
+    d = cosine_distance(img, unit_features(feats[1]).reshape(h, w, A))
+    assert abs(d[buf.mask].mean() - fe[1]) < 1e-5
+
+
+def test_reprojection_visibility_and_features():
+    V, F = icosphere(2)
+    cam = front_camera((48, 64))
+    A = 4
+    rng = np.random.default_rng(0)
+    ref = rng.standard_normal((12, 16, A)).astype(np.float32)
+    R = reproject_reference(V, F, ref, cam)
+    # the camera looks along +z from z = -2: the near (z < 0) hemisphere is visible
+    assert R.visible_vertices[V[:, 2] < -0.2].all()
+    assert not R.visible_vertices[V[:, 2] > 0.2].any()
+    assert np.all(R.vertex_features[~R.visible_vertices] == 0)
+    assert np.all(R.visible_vertices[F[R.render_faces]])
+    # constant reference map: every visible vertex samples that constant (away from the border)
+    const = np.ones((12, 16, A), np.float32) / 2
+    Rc = reproject_reference(V, F, const, cam)
+    assert np.allclose(Rc.vertex_features[Rc.visible_vertices], 0.5, atol=1e-6)
+    # background of a constant map filled with its own mean stays constant
+    assert np.allclose(Rc.background, 0.5, atol=1e-6)
