@@ -103,10 +103,10 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
     # Scalar mean of the upsampled map over all pixels and channels.
     ch = np.asarray(Uh.sum(axis=0)).ravel() / H  # [h]
     cw = np.asarray(Uw.sum(axis=0)).ravel() / W  # [w]
-    mean = float(np.einsum("i,ija,j->", ch, ref, cw) / A)
+    mean = float(ch @ ref.sum(axis=2) @ cw / A)
     # Without filling: (Dh Uh) ref (Dw Uw)^T per channel.
     Ph, Pw = (Dh @ Uh).toarray(), (Dw @ Uw).toarray()  # [h, h], [w, w]
-    out = np.einsum("ij,jka,lk->ila", Ph, ref, Pw).reshape(h * w, A)
+    out = (Pw @ np.tensordot(Ph, ref, axes=(1, 0))).reshape(h * w, A)
     ys, xs = np.nonzero(footprint)
     if len(ys):
         up_h, up_w = _taps(Uh), _taps(Uw)          # footprint pixel -> its upsampling taps

@@ -72,11 +72,12 @@ def make_creature_mesh(n_around: int = 32, n_along: int = 48) -> tuple[np.ndarra
     # Non-axisymmetric cross-section (so the twist is observable): slightly elliptic, a nose on
     # the head pointing forward-right, and a dorsal ridge on the lower back.
     nose_dir, ridge_dir = 0.35 * np.pi, 1.4 * np.pi
-    lobe = lambda centre, power: np.clip(np.cos(theta - centre), 0.0, None) ** power  # noqa: E731
+    nose = np.clip(np.cos(theta - nose_dir), 0.0, None) ** 4     # one-sided lobes, [n_around]
+    ridge = np.clip(np.cos(theta - ridge_dir), 0.0, None) ** 6
     scale = (1.0
              + 0.10 * np.cos(2.0 * theta)[None, :]
-             + 0.35 * _smooth_bump(t, 0.84, 0.06)[:, None] * lobe(nose_dir, 4)[None, :]
-             + 0.12 * _smooth_bump(t, 0.35, 0.12)[:, None] * lobe(ridge_dir, 6)[None, :])
+             + 0.35 * _smooth_bump(t, 0.84, 0.06)[:, None] * nose[None, :]
+             + 0.12 * _smooth_bump(t, 0.35, 0.12)[:, None] * ridge[None, :])
     r = radius[:, None] * scale  # [n_along, n_around]
 
     # A gently curved spine so the creature does not look like a lathe part.
@@ -219,7 +220,7 @@ def _raycasting_scene(vertices: np.ndarray, faces: np.ndarray):
     return scene
 
 
-def cast(scene, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cast_rays(scene, origin: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Cast rays from ``origin`` [3] along ``directions`` [n, 3].
 
     Returns primitive ids [n] int64 (-1 on a miss) and open3d's barycentrics [n, 2]: (u, v) are
@@ -281,7 +282,7 @@ def render_feature_video(frames: np.ndarray, faces: np.ndarray, vertex_features:
             r1 = min(h, r0 + rows_per_chunk)
             n_pix = (r1 - r0) * w
             ray_lo, ray_hi = r0 * s * w * s, r1 * s * w * s
-            prim, uv = cast(scene, origin, dirs[ray_lo:ray_hi])
+            prim, uv = cast_rays(scene, origin, dirs[ray_lo:ray_hi])
             pix = local_pixel[:ray_hi - ray_lo]
             hit = prim >= 0
             tri = faces[prim[hit]]                                   # [n_hit, 3]

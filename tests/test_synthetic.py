@@ -123,10 +123,10 @@ def test_open3d_barycentric_convention():
     weights = np.array([[0.2, 0.3, 0.5], [0.6, 0.1, 0.3], [0.1, 0.8, 0.1]])
     targets = weights @ tri
     origin = np.array([0.1, -0.2, 2.0])
-    prim, uv = synthetic.cast(scene, origin, (targets - origin).astype(np.float32))
+    prim, uv = synthetic.cast_rays(scene, origin, (targets - origin).astype(np.float32))
     np.testing.assert_array_equal(prim, 0)
     np.testing.assert_allclose(uv, weights[:, 1:], atol=1e-5)
-    prim, _ = synthetic.cast(scene, origin, np.array([[0.0, 0.0, 1.0]], dtype=np.float32))
+    prim, _ = synthetic.cast_rays(scene, origin, np.array([[0.0, 0.0, 1.0]], dtype=np.float32))
     assert prim[0] == -1
 
 
@@ -174,7 +174,7 @@ def test_pooled_features_match_point_sampling(clean_case):
     # Direct nearest-hit barycentric interpolation at the feature pixels' centres.
     origin, dirs = pixel_rays(c.camera.scaled((h, w)))
     scene = synthetic._raycasting_scene(c.gt_frames[0], c.faces)
-    prim, uv = synthetic.cast(scene, origin, dirs.astype(np.float32))
+    prim, uv = synthetic.cast_rays(scene, origin, dirs.astype(np.float32))
     hit = prim >= 0
     tri = c.faces[prim[hit]]
     bary = np.concatenate([1.0 - uv[hit].sum(1, keepdims=True), uv[hit]], axis=1)

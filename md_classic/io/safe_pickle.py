@@ -102,19 +102,35 @@ def _fresh_dtype(obj: Any, align: bool = False, copy: bool = True) -> np.dtype:
     return np.dtype(obj, bool(align), True)
 
 
+def _latin1_encode(text: str, encoding: str = "latin1") -> bytes:
+    """``_codecs.encode`` limited to latin-1: how protocol-2 pickles from Python 3 store bytes.
+
+    The real function accepts any codec name; only the one pickle uses is let through.
+    """
+    if not isinstance(text, str) or encoding.lower().replace("-", "") not in ("latin1",
+                                                                                "iso88591"):
+        raise pickle.UnpicklingError(f"unexpected _codecs.encode({encoding!r}) in pickle")
+    return text.encode("latin-1")
+
+
 def numpy_globals() -> dict[tuple[str, str], Any]:
     """Allowlist entries that let a pickle rebuild plain numpy arrays and scalars.
 
     Covers both the numpy 1.x (``numpy.core``) and 2.x (``numpy._core``) spellings; the
-    reconstructors are taken from numpy's own ``__reduce__`` so they match this numpy.
+    reconstructors are taken from numpy's own ``__reduce__`` so they match this numpy. Also
+    admits ``_codecs.encode`` for latin-1 only, which protocol 2 uses for bytes objects.
     """
     reconstruct = np.empty(0).__reduce__()[0]
     scalar = np.float64(0).__reduce__()[0]
+    frombuffer = np.ones(1).__reduce_ex__(5)[0]  # what protocol 5 uses for array data
     out: dict[tuple[str, str], Any] = {("numpy", "ndarray"): np.ndarray,
-                                       ("numpy", "dtype"): _fresh_dtype}
+                                       ("numpy", "dtype"): _fresh_dtype,
+                                       ("_codecs", "encode"): _latin1_encode}
     for core in ("numpy.core.multiarray", "numpy._core.multiarray"):
         out[(core, "_reconstruct")] = reconstruct
         out[(core, "scalar")] = scalar
+    for numeric in ("numpy.core.numeric", "numpy._core.numeric"):
+        out[(numeric, "_frombuffer")] = frombuffer
     return out
 
 

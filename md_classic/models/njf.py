@@ -66,12 +66,11 @@ def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, cente
 def _factorize(A: sp.csc_matrix):
     """Factorise the SPD matrix A [n, n] once; returns solve(b [n, k]) -> x [n, k]."""
     try:
-        from sksparse.cholmod import cholesky  # faster when available; optional dependency
+        from sksparse.cholmod import cholesky  # optional; a Cholesky beats LU when present
     except ImportError:
         cholesky = None
     if cholesky is not None:
-        factor = cholesky(A)
-        return factor
+        return cholesky(A)  # the Factor object is callable: factor(b) solves A x = b
     # A is SPD: no pivoting is needed, and a symmetric fill-reducing ordering on A + A^T
     # gives about half the fill of the default COLAMD ordering.
     lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
@@ -89,9 +88,12 @@ class NJFModel(AnimationModel):
     Per-frame parameters (P = 9M + 9): [jacobians (M*9, row-major per face), rotation (3),
     translation (3), centre (3)]; ``p_init`` = identity Jacobians and zeros.
 
-    Attributes besides the AnimationModel ones: ``face_areas`` [M], ``n_factorizations``
-    (stays 1), ``n_solves`` (number of multi-RHS solves with the stored factor, forward and
-    adjoint).
+    Attributes besides the AnimationModel ones: ``rest_mean`` [3]; ``face_areas`` [M];
+    ``G`` [3M, N] sparse gradient operator with face-major rows (row 3i + d is d/dx_d on
+    face i, so ``(G @ X).reshape(M, 3, 3).transpose(0, 2, 1)`` are the Jacobians of X [N, 3]);
+    ``n_factorizations`` (1 after construction, and it stays 1); ``n_solves`` (number of
+    multi-RHS solves with the stored factor, forward and adjoint; one per call for all
+    frames).
     """
 
     name = "njf"
@@ -118,15 +120,15 @@ class NJFModel(AnimationModel):
         # so that G @ Phi [N, 3] reshapes to [M, 3 (d), 3 (k)] = transposed per-face Jacobians.
         G = igl.grad(V, F).tocsr()
         perm = (np.arange(3)[None, :] * M + np.arange(M)[:, None]).ravel()
-        self._G = G[perm].tocsr()  # [3M, N]
+        self.G = G[perm].tocsr()  # [3M, N]
         self._w = np.repeat(self.face_areas, 3)  # [3M] area weight of each gradient row
-        self._GtA = (self._G.T @ sp.diags(self._w)).tocsr()  # [N, 3M]
-        lap = (self._GtA @ self._G).tocsc()  # [N, N], cotangent Laplacian
+        self._GtA = (self.G.T @ sp.diags(self._w)).tocsr()  # [N, 3M]
+        lap = (self._GtA @ self.G).tocsc()  # [N, N], cotangent Laplacian
         # Pin vertex 0 (Phi_0 = 0). The right-hand side always sums to zero (G 1 = 0), so the
         # dropped equation holds automatically and the reduced system is SPD.
-        self._solve_reduced = _factorize(lap[1:, 1:].tocsc())
-        self.n_factorizations = 1
+        self.n_factorizations = 0
         self.n_solves = 0
+        self._solve_reduced = self._factorize(lap[1:, 1:].tocsc())
         self._cache = None  # (jacobian block, Poisson vertices) of the last forward pass
 
         n_jac = 9 * M
@@ -139,6 +141,11 @@ class NJFModel(AnimationModel):
         self.p_init = np.concatenate([np.tile(np.eye(3).ravel(), M), np.zeros(9)])
 
     # -- linear algebra -------------------------------------------------------------------
+
+    def _factorize(self, A: sp.csc_matrix):
+        # The only place a factorisation happens, so n_factorizations counts them honestly.
+        self.n_factorizations += 1
+        return _factorize(A)
 
     def _solve(self, b: np.ndarray) -> np.ndarray:
         """Solve L x = b with x_0 = 0: b [N, K] -> x [N, K]."""
@@ -173,7 +180,7 @@ class NJFModel(AnimationModel):
         # Adjoint of (re-centre o pinned solve o G^T A): centre, same solve (L symmetric), A G.
         gc = g - g.mean(axis=1, keepdims=True)
         y = self._solve(np.ascontiguousarray(gc.transpose(1, 0, 2).reshape(N, 3 * L)))
-        g_field = self._w[:, None] * (self._G @ y)  # [3M, 3L]
+        g_field = self._w[:, None] * (self.G @ y)  # [3M, 3L]
         return g_field.reshape(M, 3, L, 3).transpose(2, 0, 3, 1)
 
     # -- full model -----------------------------------------------------------------------

@@ -1,0 +1,102 @@
+"""``md-classic``: the command-line layer over :func:`md_classic.fit` (``fit``, ``demo``)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .errors import InputError
+
+
+def _weights(text: str) -> dict:
+    out = {}
+    for item in filter(None, text.split(",")):
+        if "=" not in item:
+            raise InputError(None, f"--weights expects name=value pairs, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise InputError(None, f"--weights: {v!r} is not a number") from None
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="md-classic", description=(
+        "Animate a static mesh from a video diffusion model's feature video, on CPU."))
+    sub = p.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fit", help="fit an animation to a feature video")
+    f.add_argument("--mesh", required=True, help="mesh file (.obj keeps vertex order; .ply/.off/.stl/.glb)")
+    f.add_argument("--model", default="njf", choices=["njf"], help="animation model (default njf)")
+    f.add_argument("--camera", required=True,
+                   help="camera JSON: torch params.json (dist, elev, azim_offset, y_offset) or "
+                        '{"convention": "opencv", K, R, t, image_size}')
+    f.add_argument("--features", required=True,
+                   help="feature video [L, A, h, w]: .npy, .npz (key features), .safetensors or torch .pt")
+    f.add_argument("--out", required=True, help="output directory (replaced atomically)")
+    f.add_argument("--reference-frame", type=int, default=0, help="frame the mesh's pose matches (default 0)")
+    f.add_argument("--image-size", default=None,
+                   help="video resolution HxW for params.json cameras (default 704x1280)")
+    f.add_argument("--fps", type=float, default=16.0, help="animation.glb frame rate (default 16)")
+    f.add_argument("--basis", type=int, default=None, help="temporal basis size (default about L/2)")
+    f.add_argument("--weights", type=_weights, default=None,
+                   help="override loss weights, e.g. render=5,depth=0.01,smooth=0.1,fidelity=0.01,jacobian=0.5")
+    f.add_argument("--max-vertices", type=int, default=8000, help="decimate above this (default 8000)")
+    f.add_argument("--stages", type=int, default=4, help="curriculum stages (default 4)")
+    f.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per frozen-face solve")
+    f.add_argument("--max-recasts", type=int, default=6, help="re-casts per stage (default 6)")
+    f.add_argument("--time-limit", type=float, default=None, help="stop optimising after this many seconds")
+    f.add_argument("--backend", default="open3d", choices=["open3d", "embreex"], help="Embree front-end")
+    f.add_argument("--no-preview", action="store_true", help="skip preview.gif")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    d = sub.add_parser("demo", help="run the built-in synthetic example (no input files)")
+    d.add_argument("--out", default="md_classic_demo", help="output directory (default ./md_classic_demo)")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def _run_fit(args) -> int:
+    from .camera import parse_image_size
+    from .fit import fit
+    from .optimize import OptimizeOptions
+
+    size = parse_image_size(args.image_size) if args.image_size else None
+    opts = OptimizeOptions(n_stages=args.stages, inner_iterations=args.inner_iterations,
+                           max_recasts=args.max_recasts, time_limit=args.time_limit)
+    result = fit(args.mesh, args.camera, args.features, model=args.model,
+                 reference_frame=args.reference_frame, image_size=size, weights=args.weights,
+                 n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
+                 backend=args.backend, progress=not args.quiet)
+    result.save(args.out, fps=args.fps, preview=not args.no_preview)
+    print(f"md-classic: {len(result.vertices)} frames, loss {result.loss:.5f} "
+          f"(render {result.terms.get('render', float('nan')):.5f}), mean fit error "
+          f"{float(result.fit_error.mean()):.4f}, {result.timings['total']:.1f} s -> {os.path.abspath(args.out)}")
+    if result.interrupted:
+        print("md-classic: interrupted; wrote the best result so far", file=sys.stderr)
+        return 130
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "fit":
+            return _run_fit(args)
+        if args.command == "demo":
+            from .demo import run_demo
+
+            run_demo(args.out, progress=not args.quiet)
+            return 0
+    except InputError as e:
+        print(f"md-classic: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("md-classic: interrupted before any result existed; nothing written", file=sys.stderr)
+        return 130
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

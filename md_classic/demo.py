@@ -1,0 +1,61 @@
+"""The built-in example: a procedural creature, a known bend, a synthetic feature video, a fit.
+
+No external files: :func:`md_classic.synthetic.make_case` builds the mesh, the ground-truth
+motion and a "perfect" feature video (a smooth per-vertex feature field rendered at 8x the
+feature resolution and average-pooled, like 1/8-resolution U-Net features, plus noise).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def motion_errors(vertices: np.ndarray, gt_frames: np.ndarray) -> dict:
+    """Mean per-vertex distance of a fit and of the static first frame to the ground truth.
+
+    vertices, gt_frames: [L, N, 3]. Also reports both relative to the mesh's bounding-box
+    diagonal and the fit's error as a fraction of the static one.
+    """
+    fit = float(np.linalg.norm(vertices - gt_frames, axis=-1).mean())
+    static = float(np.linalg.norm(gt_frames[:1] - gt_frames, axis=-1).mean())
+    diag = float(np.linalg.norm(gt_frames[0].max(0) - gt_frames[0].min(0)))
+    return {"fit": fit, "static": static, "ratio": fit / static if static > 0 else float("nan"),
+            "fit_over_diagonal": fit / diag, "static_over_diagonal": static / diag}
+
+
+def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames: int = 16,
+             n_channels: int = 64, noise: float = 0.02, progress: bool = True, fps: float = 16.0,
+             stream=sys.stdout) -> dict:
+    """Build the synthetic case, fit it, print the comparison and write the outputs."""
+    from .fit import fit
+    from .synthetic import make_case, save_case
+
+    t0 = time.perf_counter()
+    case = make_case(n_frames=n_frames, feature_size=tuple(feature_size), n_channels=n_channels,
+                     noise=noise)
+    t_case = time.perf_counter() - t0
+    print(f"demo: procedural creature ({len(case.vertices)} vertices, {len(case.faces)} faces), "
+          f"{n_frames} frames of {n_channels}-channel features at {feature_size[0]}x{feature_size[1]} "
+          f"(built in {t_case:.1f} s)", file=stream)
+    result = fit((case.vertices, case.faces), case.camera, case.features, progress=progress)
+    errs = motion_errors(result.vertices.astype(np.float64), case.gt_frames)
+    print(f"demo: fit in {result.timings['total']:.1f} s, {result.n_evaluations} objective evaluations",
+          file=stream)
+    print(f"demo: mean per-vertex error  fit {errs['fit']:.4f}  static first frame {errs['static']:.4f}  "
+          f"(fit/static = {errs['ratio']:.2f}; mesh height 1.0)", file=stream)
+
+    def extra(tmp):
+        import json
+
+        save_case(case, os.path.join(tmp, "inputs"))
+        with open(os.path.join(tmp, "demo_errors.json"), "w") as fh:
+            json.dump(errs, fh, indent=2)
+
+    result.save(out_dir, fps=fps, extra=extra)
+    print(f"demo: wrote {os.path.abspath(out_dir)}/ (result.npz, frames/, animation.glb, "
+          f"preview.gif, report.json, inputs/)", file=stream)
+    errs["seconds"] = time.perf_counter() - t0
+    return errs

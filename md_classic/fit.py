@@ -1,0 +1,218 @@
+"""``md_classic.fit``: mesh + camera + feature video in, animated mesh out.
+
+This is the driver around the functional core: it loads and checks the inputs, puts the mesh
+in the fitting frame (the torch code's normalisation for ``params.json`` cameras), builds the
+animation model, reprojects the reference frame's features, minimises the objective and
+returns a :class:`FitResult` whose :meth:`FitResult.save` writes every output atomically.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .basis import cosine_basis, default_n_basis
+from .camera import Camera, load_camera
+from .errors import InputError
+from .losses import LossWeights
+from .objective import ReferenceObjective, unit_features
+from .optimize import OptimizeOptions, minimize_frozen
+from .reproject import reproject_reference
+
+MODELS = ("njf",)
+
+
+@dataclass
+class FitResult:
+    """The fitted animation and a record of the fit.
+
+    vertices: [L, N, 3] float32 in the input mesh's coordinates; faces: [M, 3] of the mesh
+    actually fitted (the input's faces, in input vertex order, when no preprocessing happened);
+    params: [L, P] per-frame model parameters (fitting frame); fit_error: [L] mean 1 - cos on
+    each frame's rendered foreground; loss / terms: the exact reference objective at the result
+    (all frames); fit_vertices: [L, N, 3] in the fitting frame, seen by ``camera`` (video
+    resolution). history: exact objective after each accepted step; timings: seconds per stage.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    params: np.ndarray
+    fit_error: np.ndarray
+    loss: float
+    terms: dict
+    fit_vertices: np.ndarray
+    camera: Camera
+    model: str
+    reference_frame: int
+    n_evaluations: int
+    n_casts: int
+    history: list = field(default_factory=list)
+    stages: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    preprocessing: list = field(default_factory=list)
+    normalization: dict = field(default_factory=dict)
+    interrupted: bool = False
+    message: str = ""
+    param_groups: list = field(default_factory=list)
+
+    def report(self) -> dict:
+        """The JSON-serialisable summary written as ``report.json``."""
+        return {
+            "model": self.model,
+            "reference_frame": self.reference_frame,
+            "n_frames": int(self.vertices.shape[0]),
+            "n_vertices": int(self.vertices.shape[1]),
+            "n_faces": int(len(self.faces)),
+            "loss": self.loss,
+            "loss_terms": self.terms,
+            "fit_error": [float(x) for x in self.fit_error],
+            "mean_fit_error": float(np.nanmean(self.fit_error)),
+            "n_evaluations": self.n_evaluations,
+            "n_ray_casts": self.n_casts,
+            "timings_s": self.timings,
+            "stages": self.stages,
+            "loss_history": self.history,
+            "preprocessing": self.preprocessing,
+            "normalization": self.normalization,
+            "param_groups": self.param_groups,
+            "interrupted": self.interrupted,
+            "message": self.message,
+        }
+
+    def save(self, out_dir, fps: float = 16.0, preview: bool = True, extra=None) -> str:
+        """Write result.npz, frames/*.obj, animation.glb, preview.gif and report.json.
+
+        Everything is written into a temporary sibling directory that replaces ``out_dir`` only
+        when complete. ``extra(tmp_dir)`` may add files. Returns ``out_dir``.
+        """
+        from .io.outputs import write_outputs
+
+        return write_outputs(self, out_dir, fps=fps, preview=preview, extra=extra)
+
+
+def _load_inputs(mesh, camera, features, image_size):
+    if isinstance(mesh, (str, os.PathLike)):
+        from .io.mesh import load_mesh
+
+        V, F = load_mesh(mesh)
+        mesh_name = os.fspath(mesh)
+    else:
+        V, F = (np.asarray(a) for a in mesh)
+        mesh_name = None
+        if V.ndim != 2 or V.shape[1] != 3 or len(V) == 0:
+            raise InputError(None, f"mesh vertices must be [N, 3] with N > 0, got {list(V.shape)}")
+        if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
+            raise InputError(None, f"mesh faces must be [M, 3] triangles with M > 0, got {list(F.shape)}")
+        if not np.all(np.isfinite(V)):
+            raise InputError(None, "mesh vertices contain NaN or inf")
+        if F.min() < 0 or F.max() >= len(V):
+            raise InputError(None, "mesh face indices out of range")
+    if isinstance(camera, (str, os.PathLike)):
+        cam, normalise = load_camera(camera, image_size)
+        camera_name = os.fspath(camera)
+    elif isinstance(camera, Camera):
+        cam, normalise, camera_name = camera, False, None
+    else:
+        raise TypeError("camera must be a path to a camera JSON file or a md_classic.camera.Camera")
+    if isinstance(features, (str, os.PathLike)):
+        from .io.features import load_features
+
+        feats = load_features(features)
+        features_name = os.fspath(features)
+    else:
+        feats = np.asarray(features)
+        features_name = None
+        if feats.ndim != 4:
+            raise InputError(None, f"features must be [L, A, h, w], got shape {list(feats.shape)}")
+        if feats.dtype.kind != "f" or not np.all(np.isfinite(feats)):
+            raise InputError(None, "features must be finite floats")
+    return (np.asarray(V, np.float64), np.asarray(F, np.int64), mesh_name, cam, normalise,
+            camera_name, feats, features_name)
+
+
+def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
+        image_size: tuple[int, int] | None = None, weights: LossWeights | dict | None = None,
+        n_basis: int | None = None, options: OptimizeOptions | None = None,
+        max_vertices: int = 8000, backend: str = "open3d", progress: bool = True) -> FitResult:
+    """Fit an animation of ``mesh`` to a feature video.
+
+    mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
+    camera: a camera JSON path (torch ``params.json`` or opencv convention) or a
+    :class:`~md_classic.camera.Camera` (mesh coordinates, video resolution);
+    features: a feature file path or an array [L, A, h, w];
+    model: animation model (``"njf"``); reference_frame: the frame the mesh's pose matches;
+    image_size: the video resolution (H, W) for ``params.json`` cameras (default 704x1280);
+    weights: loss weights (default: the torch code's); n_basis: temporal basis size.
+    """
+    t_start = time.perf_counter()
+    timings = {}
+    if model not in MODELS:
+        raise InputError(None, f"unknown model {model!r}; available: {', '.join(MODELS)}")
+    if isinstance(weights, dict):
+        weights = LossWeights.from_dict(weights)
+    V_in, F_in, mesh_name, cam_video, normalise, camera_name, feats, features_name = \
+        _load_inputs(mesh, camera, features, image_size)
+    L, A, h, w = feats.shape
+    if not 0 <= reference_frame < L:
+        raise InputError(features_name, f"reference frame {reference_frame} is outside the video's "
+                                        f"frames 0..{L - 1}")
+    if L < 2:
+        raise InputError(features_name, "the feature video has a single frame; nothing to animate")
+
+    # Fitting frame: the torch code normalises OBJ meshes for params.json cameras.
+    if normalise:
+        from .io.mesh import normalize_like_reference
+
+        V_fit, scale, offset = normalize_like_reference(V_in)
+        normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
+                         "note": "fitting frame = input * scale + offset (torch OBJ normalisation)"}
+    else:
+        V_fit, scale, offset = V_in.copy(), 1.0, np.zeros(3)
+        normalization = {"scale": 1.0, "offset": [0.0, 0.0, 0.0]}
+
+    from .models.njf import NJFModel
+    from .models.prepare import prepare_mesh
+
+    t = time.perf_counter()
+    prepared = prepare_mesh(V_fit, F_in, max_vertices=max_vertices)
+    V_fit, F_fit = np.asarray(prepared.vertices, np.float64), np.asarray(prepared.faces, np.int64)
+    anim = NJFModel(V_fit, F_fit)
+    timings["model_setup"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
+    reference = reproject_reference(V_fit, F_fit, ref_map, cam_video, backend)
+    if not reference.visible_vertices.any():
+        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
+                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
+    if len(reference.render_faces) == 0:
+        raise InputError(camera_name, "the camera sees too little of the mesh: no face has all "
+                                      "three vertices visible")
+    cam_feat = cam_video.scaled((h, w))
+    objective = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend)
+    timings["reprojection"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    K = default_n_basis(L) if n_basis is None else int(n_basis)
+    B = cosine_basis(L, K, reference_frame)
+    res = minimize_frozen(objective, B, options, progress=progress)
+    timings["optimisation"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    fit_vertices = anim.vertices(res.params)
+    fit_error = objective.fit_error(res.params)
+    vertices = ((fit_vertices - offset) / scale).astype(np.float32)
+    timings["finalise"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    return FitResult(
+        vertices=vertices, faces=F_fit.astype(np.int32), params=res.params.astype(np.float32),
+        fit_error=fit_error, loss=res.fun, terms=res.terms, fit_vertices=fit_vertices.astype(np.float32),
+        camera=cam_video, model=model, reference_frame=reference_frame,
+        n_evaluations=res.n_evaluations, n_casts=res.n_casts, history=res.history, stages=res.stages,
+        timings=timings, preprocessing=list(prepared.notes), normalization=normalization,
+        interrupted=res.interrupted, message=res.message,
+        param_groups=[{"name": g.name, "start": g.start, "stop": g.stop} for g in anim.groups],
+    )

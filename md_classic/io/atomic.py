@@ -1,0 +1,133 @@
+"""Write outputs so that a crash or Ctrl-C never leaves a half-written result in place.
+
+Everything is first written under a temporary name in the destination's own directory (so
+the final rename stays on one filesystem and is atomic), then renamed over the target.
+Temporary names start with a dot and contain ``.tmp-``, so a leftover is easy to spot.
+"""
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import shutil
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from md_classic.errors import InputError
+
+
+def _sibling_name(target: Path, tag: str) -> Path:
+    return target.parent / f".{target.name}.{tag}-{secrets.token_hex(4)}"
+
+
+def _make_unique(target: Path, tag: str, make: Callable[[Path], object]):
+    """Create a fresh sibling of ``target`` with ``make``; retry on the rare name clash.
+
+    Created with the ordinary os calls (not tempfile's 0600/0700 ones) so the result gets the
+    same permissions under the user's umask as a directly written output would.
+    """
+    for _ in range(100):
+        candidate = _sibling_name(target, tag)
+        try:
+            return candidate, make(candidate)
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"could not create a temporary name next to {target}")
+
+
+def _fsync_dir(directory: Path) -> None:
+    # Makes the rename itself durable; not possible on every platform/filesystem.
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_output_dir(final_dir: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary sibling directory that replaces ``final_dir`` on success.
+
+    On normal exit an existing ``final_dir`` is renamed aside, the temporary directory is
+    renamed into its place and the old one deleted. On any exception (KeyboardInterrupt
+    included) the temporary directory is removed and ``final_dir`` is left untouched.
+    """
+    final = Path(final_dir)
+    if final.exists() and not final.is_dir():
+        raise InputError(final, "output path exists and is not a directory")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp, _ = _make_unique(final, "tmp", os.mkdir)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    try:
+        if final.exists():
+            # Reserve a unique name, then move the previous output onto it.
+            old, _ = _make_unique(final, "old", os.mkdir)
+            os.rmdir(old)
+            os.rename(final, old)
+        try:
+            os.rename(tmp, final)
+        except BaseException:
+            if old is not None:
+                os.rename(old, final)  # put the previous output back
+                old = None
+            raise
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _fsync_dir(final.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _open_exclusive(path: Path) -> int:
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+
+
+def _atomic_write(path: str | os.PathLike, write: Callable[[object], None]) -> Path:
+    """Create a temp file next to ``path``, ``write(fileobj)`` into it, fsync, rename over."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp, fd = _make_unique(target, "tmp", _open_exclusive)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(target.parent)
+    return target
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically; returns the path."""
+    return _atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_text(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:
+    """Write ``text`` to ``path`` atomically (no newline translation); returns the path."""
+    return atomic_write_bytes(path, text.encode(encoding))
+
+
+def atomic_save_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
+    """``np.savez(path, **arrays)`` atomically; returns the path.
+
+    The file is written exactly at ``path``: unlike ``np.savez`` given a name, no ``.npz`` is
+    appended (numpy writes to our open temp file, so it never sees a name to extend).
+    """
+    return _atomic_write(path, lambda fh: np.savez(fh, **arrays))

@@ -1,0 +1,211 @@
+"""Reading and writing triangle meshes.
+
+OBJ files are parsed here (vectorised, keeping the file's vertex order exactly, because
+per-vertex outputs must line up with the user's mesh); the other formats go through trimesh
+with ``process=False`` so that it neither merges nor reorders vertices.
+"""
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+
+from md_classic.errors import InputError
+from md_classic.io.atomic import atomic_write_text
+
+TRIMESH_EXTENSIONS = (".ply", ".off", ".stl", ".glb", ".gltf")
+SUPPORTED_EXTENSIONS = (".obj",) + TRIMESH_EXTENSIONS
+
+_SLASH_TAIL = re.compile(r"/\S*")
+
+
+def _parse_obj(path: str, text: str) -> tuple[np.ndarray, np.ndarray]:
+    """OBJ text -> (vertices [N, 3] float64, faces [M, 3] int64, 0-based). Not yet validated."""
+    if "\\" in text:  # line continuations
+        text = re.sub(r"\\\r?\n", " ", text)
+    text = text.replace("\t", " ")
+    lines = [ln.lstrip() for ln in text.splitlines()]
+    v_lines = [ln[2:] for ln in lines if ln.startswith("v ")]
+    f_lines = [ln[2:] for ln in lines if ln.startswith("f ")]
+
+    # Vertices: "v x y z [w]" (some exporters append "r g b"); only x y z are used.
+    v_toks = [ln.split() for ln in v_lines]
+    if v_toks:
+        v_lens = np.fromiter(map(len, v_toks), dtype=np.int64, count=len(v_toks))
+        if v_lens.min() < 3:
+            k = int(np.argmin(v_lens >= 3))
+            raise InputError(path, f"malformed vertex line 'v {v_lines[k].strip()}' "
+                                   "(expected 'v x y z')")
+        rows = v_toks if v_lens.min() == v_lens.max() else [t[:3] for t in v_toks]
+        try:
+            vertices = np.array(rows, dtype=np.float64)[:, :3]
+        except ValueError as e:
+            raise InputError(path, f"malformed vertex coordinates: {e}") from None
+    else:
+        vertices = np.zeros((0, 3), np.float64)
+
+    # Faces: "f a b c" where each corner is "v", "v/vt", "v/vt/vn" or "v//vn".
+    f_toks = [ln.split() for ln in f_lines]
+    if not f_toks:
+        if any(ln.startswith(("l ", "p ")) for ln in lines):
+            raise InputError(path, "not a triangle mesh: the file has line/point elements "
+                                   "and no faces")
+        return vertices, np.zeros((0, 3), np.int64)
+    f_lens = np.fromiter(map(len, f_toks), dtype=np.int64, count=len(f_toks))
+    n_poly = int(np.count_nonzero(f_lens > 3))
+    if n_poly:
+        raise InputError(path, f"non-triangle faces: {n_poly} faces with more than 3 vertices; "
+                               "triangulate the mesh first")
+    if f_lens.min() < 3:
+        k = int(np.argmin(f_lens >= 3))
+        raise InputError(path, f"malformed face line 'f {f_lines[k].strip()}' "
+                               "(a face needs 3 vertices)")
+    body = " ".join(" ".join(t) for t in f_toks)
+    if "/" in body:
+        body = _SLASH_TAIL.sub("", body)
+    try:
+        raw = np.array(body.split(), dtype=np.int64).reshape(-1, 3)
+    except ValueError as e:
+        raise InputError(path, f"malformed face indices: {e}") from None
+    if (raw == 0).any():
+        raise InputError(path, "face index 0 is invalid (OBJ vertex indices start at 1)")
+    faces = raw - 1
+    neg = raw < 0
+    if neg.any():
+        # A negative index counts back from the last vertex defined before that face line.
+        n_before = []
+        count = 0
+        for ln in lines:
+            if ln.startswith("v "):
+                count += 1
+            elif ln.startswith("f "):
+                n_before.append(count)
+        n_before = np.asarray(n_before, dtype=np.int64)[:, None]
+        faces = np.where(neg, n_before + raw, faces)
+    bad = (faces < 0) | (faces >= vertices.shape[0])
+    if bad.any():
+        k = int(np.argmax(bad.any(axis=1)))
+        raise InputError(path, f"face index out of range: face {k} ('f {f_lines[k].strip()}') "
+                               f"refers to a vertex beyond the {vertices.shape[0]} vertices "
+                               "in the file")
+    return vertices, faces
+
+
+def _load_with_trimesh(path: str, ext: str) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, file_type=ext[1:], process=False)
+    except Exception as e:  # trimesh's loaders raise many different types on bad input
+        raise InputError(path, f"could not read mesh: {type(e).__name__}: {e}") from None
+    if isinstance(loaded, trimesh.Scene):
+        # Bake each node's transform so the result is in world space, like a viewer shows it.
+        geoms = list(loaded.dump())
+        meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh)]
+        if not meshes:
+            if geoms:
+                kinds = sorted({type(g).__name__ for g in geoms})
+                raise InputError(path, f"not a triangle mesh: the scene holds {', '.join(kinds)}")
+            raise InputError(path, "empty mesh: the scene holds no geometry")
+        mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+    elif isinstance(loaded, trimesh.Trimesh):
+        mesh = loaded
+    else:
+        raise InputError(path, f"not a triangle mesh: the file holds a {type(loaded).__name__}")
+    faces = np.asarray(mesh.faces)
+    if faces.ndim != 2 or (faces.size and faces.shape[1] != 3):
+        raise InputError(path, "not a triangle mesh")
+    return (np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3),
+            faces.astype(np.int64).reshape(-1, 3))
+
+
+def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Load a triangle mesh -> (vertices [N, 3] float64, faces [M, 3] int64, 0-based).
+
+    .obj is parsed natively (vertex order kept exactly, negative indices resolved, faces with
+    more than 3 corners refused); .ply/.off/.stl/.glb/.gltf go through trimesh without
+    processing (glTF scenes are flattened into world space). Every problem raises one
+    InputError naming the file.
+    """
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if not os.path.exists(path):
+        raise InputError(path, "file not found")
+    if os.path.isdir(path):
+        raise InputError(path, "is a directory, expected a mesh file")
+    if ext not in SUPPORTED_EXTENSIONS:
+        raise InputError(path, f"unsupported mesh format {ext or '(none)'!r} "
+                               f"(supported: {', '.join(SUPPORTED_EXTENSIONS)})")
+    if ext == ".obj":
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        except OSError as e:
+            raise InputError(path, f"cannot read file: {e.strerror or e}") from None
+        if b"\0" in data[:4096]:
+            raise InputError(path, "unreadable .obj file: it is binary, not text")
+        vertices, faces = _parse_obj(path, data.decode("utf-8", errors="replace"))
+    else:
+        vertices, faces = _load_with_trimesh(path, ext)
+
+    if vertices.shape[0] == 0:
+        raise InputError(path, "empty mesh: no vertices")
+    if faces.shape[0] == 0:
+        raise InputError(path, "empty mesh: no faces")
+    finite = np.isfinite(vertices).all(axis=1)
+    if not finite.all():
+        raise InputError(path, f"non-finite vertex coordinates (NaN or inf) in "
+                               f"{int(np.count_nonzero(~finite))} vertices, first vertex "
+                               f"{int(np.argmin(finite))}")
+    bad = (faces < 0) | (faces >= vertices.shape[0])
+    if bad.any():
+        k = int(np.argmax(bad.any(axis=1)))
+        raise InputError(path, f"face index out of range: face {k} {faces[k].tolist()} with "
+                               f"{vertices.shape[0]} vertices")
+    return vertices, faces
+
+
+def save_obj(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Write vertices [N, 3] and 0-based faces [M, 3] as an OBJ file (atomically).
+
+    Coordinates use 9 significant digits, which round-trips float32 exactly.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"save_obj: expected vertices [N, 3] and faces [M, 3], got "
+                         f"{v.shape} and {f.shape}")
+    if f.size and (f.min() < 0 or f.max() >= v.shape[0]):
+        raise ValueError("save_obj: face index out of range")
+    # One %-format over the whole array runs in C; a Python loop per line is ~10x slower.
+    v_text = ("v %.9g %.9g %.9g\n" * v.shape[0]) % tuple(v.ravel().tolist())
+    f_text = ("f %d %d %d\n" * f.shape[0]) % tuple((f.astype(np.int64) + 1).ravel().tolist())
+    atomic_write_text(path, v_text + f_text)
+
+
+def normalize_like_reference(vertices: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Normalise a mesh the way the torch code does before fitting.
+
+    vertices: [N, 3]. Steps, exactly: scale into [0, 1] with the GLOBAL min/max over all
+    axes, then per axis subtract that axis' min and half its extent, which centres each
+    axis' bounding box on 0 (the longest axis spans [-0.5, 0.5]).
+
+    Returns (normalized [N, 3] float64, scale, offset [3]) with
+    ``normalized == vertices * scale + offset`` up to rounding.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    lo, hi = v.min(), v.max()
+    if not hi > lo:
+        raise InputError(None, "cannot normalise a mesh whose vertices all coincide")
+    n = (v - lo) / (hi - lo)
+    n = n - n.min(axis=0)
+    n = n - n.max(axis=0) / 2
+    scale = 1.0 / (hi - lo)
+    offset = -(v.min(axis=0) + v.max(axis=0)) / 2 * scale
+    return n, float(scale), offset
+
+
+def denormalize(normalized: np.ndarray, scale: float, offset: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`normalize_like_reference`: [N, 3] (or [..., 3]) -> original frame."""
+    return (np.asarray(normalized, dtype=np.float64) - np.asarray(offset)) / scale
