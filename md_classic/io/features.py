@@ -48,7 +48,7 @@ def _load_npy(path: str, mmap: bool) -> np.ndarray:
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except ValueError as e:
-        if "pickle" in str(e).lower():
+        if "pickle" in str(e).lower() or "python objects" in str(e).lower():
             raise InputError(path, "the .npy holds Python objects, not a numeric array") \
                 from None
         raise InputError(path, f"corrupt or unreadable .npy file: {e}") from None

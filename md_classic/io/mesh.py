@@ -17,78 +17,94 @@ from md_classic.io.atomic import atomic_write_text
 TRIMESH_EXTENSIONS = (".ply", ".off", ".stl", ".glb", ".gltf")
 SUPPORTED_EXTENSIONS = (".obj",) + TRIMESH_EXTENSIONS
 
-_SLASH_TAIL = re.compile(r"/\S*")
+# Every vertex line, with its first three coordinates (a missing one captures b"").
+_V_RE = re.compile(rb"^[ \t]*v(?=[ \t\r\n]|$)(?:[ \t]+(\S+))?(?:[ \t]+(\S+))?(?:[ \t]+(\S+))?",
+                   re.M)
+# Every face line: three corner vertex indices ("v", "v/vt", "v/vt/vn", "v//vn") and whatever
+# follows them. A non-empty rest, or a missing corner, sends the file to the slow path that
+# tells polygons from malformed lines.
+_CORNER = rb"(?:[ \t]+(-?\d+)(?:/\S*)?(?=[ \t\r\n]|$))?"
+_F_RE = re.compile(rb"^[ \t]*f(?=[ \t\r\n]|$)" + _CORNER * 3 + rb"[ \t]*([^\r\n]*)", re.M)
+_F_LINE_RE = re.compile(rb"^[ \t]*f(?=[ \t\r\n]|$)([^\r\n]*)", re.M)
+_CORNER_TOKEN_RE = re.compile(rb"-?\d+(?:/\S*)?")
+_VF_RE = re.compile(rb"^[ \t]*([vf])(?=[ \t\r\n]|$)", re.M)
+_LP_RE = re.compile(rb"^[ \t]*[lp][ \t]", re.M)
 
 
-def _parse_obj(path: str, text: str) -> tuple[np.ndarray, np.ndarray]:
-    """OBJ text -> (vertices [N, 3] float64, faces [M, 3] int64, 0-based). Not yet validated."""
-    if "\\" in text:  # line continuations
-        text = re.sub(r"\\\r?\n", " ", text)
-    text = text.replace("\t", " ")
-    lines = [ln.lstrip() for ln in text.splitlines()]
-    v_lines = [ln[2:] for ln in lines if ln.startswith("v ")]
-    f_lines = [ln[2:] for ln in lines if ln.startswith("f ")]
+def _explain_bad_faces(path: str, data: bytes) -> None:
+    """Raise the InputError for face lines the fast regex could not take (polygons, junk)."""
+    n_poly = 0
+    first_bad = None
+    for rest in _F_LINE_RE.findall(data):
+        toks = rest.split(b"#", 1)[0].split()
+        if len(toks) == 3 and all(_CORNER_TOKEN_RE.fullmatch(t) for t in toks):
+            continue
+        if len(toks) > 3 and all(_CORNER_TOKEN_RE.fullmatch(t) for t in toks):
+            n_poly += 1
+        elif first_bad is None:
+            first_bad = b"f " + b" ".join(toks)
+    if n_poly:
+        raise InputError(path, f"non-triangle faces: {n_poly} faces with more than 3 vertices; "
+                               "triangulate the mesh first")
+    line = (first_bad or b"f").decode("utf-8", "replace")
+    raise InputError(path, f"malformed face line {line!r} (expected 'f a b c' with integer "
+                           "vertex indices)")
+
+
+def _parse_obj(path: str, data: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """OBJ bytes -> (vertices [N, 3] float64, faces [M, 3] int64, 0-based). Not yet validated.
+
+    Regular expressions over the whole file pick out the v/f lines in C; a Python loop per
+    line would take several seconds on a million-face mesh.
+    """
+    if b"\\" in data:  # line continuations
+        data = re.sub(rb"\\\r?\n", b" ", data)
 
     # Vertices: "v x y z [w]" (some exporters append "r g b"); only x y z are used.
-    v_toks = [ln.split() for ln in v_lines]
-    if v_toks:
-        v_lens = np.fromiter(map(len, v_toks), dtype=np.int64, count=len(v_toks))
-        if v_lens.min() < 3:
-            k = int(np.argmin(v_lens >= 3))
-            raise InputError(path, f"malformed vertex line 'v {v_lines[k].strip()}' "
+    v_rows = _V_RE.findall(data)
+    if v_rows:
+        v_tok = np.array(v_rows, dtype=bytes)
+        missing = (v_tok == b"").any(axis=1)
+        if missing.any():
+            k = int(np.argmax(missing))
+            shown = b" ".join(t for t in v_rows[k] if t).decode("utf-8", "replace")
+            raise InputError(path, f"malformed vertex line {('v ' + shown).strip()!r} "
                                    "(expected 'v x y z')")
-        rows = v_toks if v_lens.min() == v_lens.max() else [t[:3] for t in v_toks]
         try:
-            vertices = np.array(rows, dtype=np.float64)[:, :3]
+            vertices = v_tok.astype(np.float64)
         except ValueError as e:
             raise InputError(path, f"malformed vertex coordinates: {e}") from None
     else:
         vertices = np.zeros((0, 3), np.float64)
 
-    # Faces: "f a b c" where each corner is "v", "v/vt", "v/vt/vn" or "v//vn".
-    f_toks = [ln.split() for ln in f_lines]
-    if not f_toks:
-        if any(ln.startswith(("l ", "p ")) for ln in lines):
+    f_rows = _F_RE.findall(data)
+    if not f_rows:
+        if _LP_RE.search(data):
             raise InputError(path, "not a triangle mesh: the file has line/point elements "
                                    "and no faces")
         return vertices, np.zeros((0, 3), np.int64)
-    f_lens = np.fromiter(map(len, f_toks), dtype=np.int64, count=len(f_toks))
-    n_poly = int(np.count_nonzero(f_lens > 3))
-    if n_poly:
-        raise InputError(path, f"non-triangle faces: {n_poly} faces with more than 3 vertices; "
-                               "triangulate the mesh first")
-    if f_lens.min() < 3:
-        k = int(np.argmin(f_lens >= 3))
-        raise InputError(path, f"malformed face line 'f {f_lines[k].strip()}' "
-                               "(a face needs 3 vertices)")
-    body = " ".join(" ".join(t) for t in f_toks)
-    if "/" in body:
-        body = _SLASH_TAIL.sub("", body)
-    try:
-        raw = np.array(body.split(), dtype=np.int64).reshape(-1, 3)
-    except ValueError as e:
-        raise InputError(path, f"malformed face indices: {e}") from None
+    f_tok = np.array(f_rows, dtype=bytes)
+    if (f_tok[:, :3] == b"").any() or (f_tok[:, 3] != b"").any():
+        rest = f_tok[:, 3]
+        # a trailing comment is the one harmless thing that can follow three corners
+        if (f_tok[:, :3] == b"").any() or not all(r.startswith(b"#") for r in rest[rest != b""]):
+            _explain_bad_faces(path, data)
+    raw = f_tok[:, :3].astype(np.int64)
     if (raw == 0).any():
         raise InputError(path, "face index 0 is invalid (OBJ vertex indices start at 1)")
     faces = raw - 1
     neg = raw < 0
     if neg.any():
         # A negative index counts back from the last vertex defined before that face line.
-        n_before = []
-        count = 0
-        for ln in lines:
-            if ln.startswith("v "):
-                count += 1
-            elif ln.startswith("f "):
-                n_before.append(count)
-        n_before = np.asarray(n_before, dtype=np.int64)[:, None]
+        kinds = np.array(_VF_RE.findall(data), dtype=bytes)
+        n_before = np.cumsum(kinds == b"v")[kinds == b"f"][:, None]
         faces = np.where(neg, n_before + raw, faces)
     bad = (faces < 0) | (faces >= vertices.shape[0])
     if bad.any():
         k = int(np.argmax(bad.any(axis=1)))
-        raise InputError(path, f"face index out of range: face {k} ('f {f_lines[k].strip()}') "
-                               f"refers to a vertex beyond the {vertices.shape[0]} vertices "
-                               "in the file")
+        raise InputError(path, f"face index out of range: face {k} (indices "
+                               f"{raw[k].tolist()} in the file) refers to a vertex beyond the "
+                               f"{vertices.shape[0]} vertices in the file")
     return vertices, faces
 
 
@@ -145,7 +161,7 @@ def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             raise InputError(path, f"cannot read file: {e.strerror or e}") from None
         if b"\0" in data[:4096]:
             raise InputError(path, "unreadable .obj file: it is binary, not text")
-        vertices, faces = _parse_obj(path, data.decode("utf-8", errors="replace"))
+        vertices, faces = _parse_obj(path, data)
     else:
         vertices, faces = _load_with_trimesh(path, ext)
 
