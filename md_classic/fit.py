@@ -129,8 +129,23 @@ def _load_inputs(mesh, camera, features, image_size):
             raise InputError(None, f"features must be [L, A, h, w], got shape {list(feats.shape)}")
         if feats.dtype.kind != "f" or not np.all(np.isfinite(feats)):
             raise InputError(None, "features must be finite floats")
+    _check_layout(feats, cam, features_name)
     return (np.asarray(V, np.float64), np.asarray(F, np.int64), mesh_name, cam, normalise,
             camera_name, feats, features_name)
+
+
+def _check_layout(feats: np.ndarray, cam: Camera, features_name) -> None:
+    """The feature maps must cover the camera's image: same aspect ratio as the video."""
+    L, A, h, w = feats.shape
+    H, W = cam.image_size
+    if abs((h / w) / (H / W) - 1.0) > 0.02:
+        hint = ""
+        if abs((feats.shape[1] / feats.shape[2]) / (H / W) - 1.0) <= 0.02:
+            hint = ("; it looks channels-last [L, h, w, A]: transpose it to [L, A, h, w] "
+                    "(numpy: features.transpose(0, 3, 1, 2))")
+        raise InputError(features_name, f"feature layout {list(feats.shape)} does not match the camera: "
+                                        f"maps of {h}x{w} for a {H}x{W} video (different aspect ratio); "
+                                        f"expected [L, A, h, w]{hint}")
 
 
 def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,

@@ -286,7 +286,7 @@ def test_normalize_features():
     frame = np.random.default_rng(1).standard_normal((7, 3, 4)).astype(np.float16)
     frame[:, 1, 2] = 0
     out = normalize_features(frame)
-    assert out.shape == (3, 4, 7) and out.dtype == np.float32
+    assert out.shape == (3, 4, 7) and out.dtype == np.float32 and out.flags.c_contiguous
     norms = np.linalg.norm(out, axis=-1)
     mask = np.ones((3, 4), bool)
     mask[1, 2] = False

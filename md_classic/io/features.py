@@ -211,18 +211,21 @@ def normalize_features(frame: np.ndarray) -> np.ndarray:
     """
     f = np.moveaxis(np.asarray(frame, dtype=np.float32), 0, -1)
     norm = np.sqrt(np.einsum("hwa,hwa->hw", f, f))[..., None]
-    return f / np.maximum(norm, np.float32(1e-12))
+    # An explicit C-order output: dividing the transposed view would keep its [A, h, w]
+    # memory layout, making every later per-pixel access strided.
+    out = np.empty(f.shape, dtype=np.float32)
+    return np.divide(f, np.maximum(norm, np.float32(1e-12)), out=out)
 
 
-def select_reference_frame(n_frames: int, reference_frame: int) -> int:
-    """Validate a reference-frame index against ``n_frames`` frames; returns it in ``0..L-1``.
+def select_reference_frame(L: int, reference_frame: int) -> int:
+    """Validate a reference-frame index against ``L`` frames; returns it in ``0..L-1``.
 
     Negative indices count from the end, as in Python.
     """
     if isinstance(reference_frame, bool) or not isinstance(reference_frame, (int, np.integer)):
         raise InputError(None, f"reference frame must be an integer, got {reference_frame!r}")
     r = int(reference_frame)
-    if not -n_frames <= r < n_frames:
-        raise InputError(None, f"reference frame {r} is out of range for {n_frames} frames "
-                               f"(valid: 0..{n_frames - 1})")
-    return r % n_frames
+    if not -L <= r < L:
+        raise InputError(None, f"reference frame {r} is out of range for {L} frames "
+                               f"(valid: 0..{L - 1})")
+    return r % L

@@ -352,7 +352,8 @@ def torch_globals(path: str) -> dict[tuple[str, str], Any]:
 
 
 def _find_data_pkl(path: str, names: list[str]) -> str:
-    candidates = [n for n in names if n.endswith("data.pkl") and n.count("/") <= 1]
+    candidates = [n for n in names
+                  if n == "data.pkl" or (n.count("/") == 1 and n.endswith("/data.pkl"))]
     if not candidates:
         if any(n.endswith("constants.pkl") for n in names):
             raise InputError(path, "this is a TorchScript archive (torch.jit.save), not a "
@@ -368,8 +369,8 @@ def load_torch_file(path: str | os.PathLike) -> Any:
 
     Returns the saved object with every tensor replaced by a read-only array (views of a
     memory map of the file where the storage is stored uncompressed; bfloat16 -> float32)
-    and torch dtype objects replaced by their names (``torch.float32`` -> ``"float32"``). Anything else in the pickle beyond
-    plain containers and tensors is refused.
+    and torch dtype objects replaced by their names (``torch.float32`` -> ``"float32"``).
+    Anything else in the pickle beyond plain containers and tensors is refused.
     """
     path = os.fspath(path)
     if not os.path.isfile(path):

@@ -1,0 +1,200 @@
+"""The md-classic command line: a full fit on generated files, and every bad input."""
+import json
+import os
+import pickle
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from md_classic.cli import main
+from md_classic.io.gltf import read_morph_glb
+from md_classic.io.mesh import load_mesh
+from md_classic.synthetic import make_case, save_case
+
+FAST = ["--stages", "1", "--max-recasts", "2", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("case")
+    case = make_case(n_frames=6, feature_size=(22, 40), n_channels=8, noise=0.01, mesh_resolution=(12, 16))
+    paths = save_case(case, d)
+    return case, paths
+
+
+def run(args):
+    return main([str(a) for a in args])
+
+
+def test_fit_writes_all_outputs(inputs, tmp_path, capsys):
+    case, p = inputs
+    out = tmp_path / "out"
+    rc = run(["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"],
+              "--out", out, "--fps", "12"] + FAST)
+    assert rc == 0
+    assert "frames" in capsys.readouterr().out
+    r = np.load(out / "result.npz")
+    L, N = case.gt_frames.shape[:2]
+    assert r["vertices"].shape == (L, N, 3) and r["vertices"].dtype == np.float32
+    assert np.array_equal(r["faces"], case.faces)  # no preprocessing: input order kept
+    assert r["fit_error"].shape == (L,) and r["params"].shape[0] == L
+    objs = sorted(os.listdir(out / "frames"))
+    assert objs == [f"frame_{l:03d}.obj" for l in range(L)]
+    v5, f5 = load_mesh(out / "frames" / "frame_005.obj")
+    assert np.allclose(v5, r["vertices"][5], atol=1e-5)
+    frames, faces = read_morph_glb(out / "animation.glb")
+    assert np.allclose(frames, r["vertices"], atol=1e-5) and np.array_equal(faces, r["faces"])
+    from PIL import Image
+
+    with Image.open(out / "preview.gif") as im:
+        assert im.n_frames >= 2
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["fps"] == 12 and rep["n_frames"] == L
+    assert set(rep["loss_terms"]) >= {"render", "depth", "smooth", "fidelity", "jacobian"}
+    assert rep["n_evaluations"] > 0 and "optimisation" in rep["timings_s"]
+    assert rep["loss_history"][0]["loss"] >= rep["loss"]
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no temporary directory left
+
+
+def test_console_script_entry_point(inputs, tmp_path):
+    case, p = inputs
+    proc = subprocess.run([sys.executable, "-m", "md_classic", "fit", "--mesh", p["mesh"], "--camera",
+                           p["camera"], "--features", str(tmp_path / "missing.npy"), "--out",
+                           str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "missing.npy" in proc.stderr and "not found" in proc.stderr
+    assert proc.stderr.count("\n") == 1  # one clear line, no traceback
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("touch PWNED",))
+
+
+def _bad_features(kind, tmp_path, case):
+    f = tmp_path / "features.npy"
+    if kind == "missing":
+        return tmp_path / "nope.npy", "not found"
+    if kind == "corrupt":
+        f.write_bytes(b"\x93NUMPY garbage that is not an array")
+        return f, ""
+    if kind == "rank":
+        np.save(f, case.features[0])
+        return f, "rank|shape|dimension"
+    if kind == "layout":
+        np.save(f, np.ascontiguousarray(case.features.transpose(0, 2, 3, 1)))
+        return f, "layout|channels-last"
+    if kind == "nan":
+        x = case.features.copy()
+        x[2, 0, 3, 4] = np.nan
+        np.save(f, x)
+        return f, "NaN|inf"
+    if kind == "pickle":
+        f = tmp_path / "features.pt"
+        with zipfile.ZipFile(f, "w") as z:
+            z.writestr("archive/data.pkl", pickle.dumps(_Evil(), protocol=2))
+        return f, "refus"
+    raise ValueError(kind)
+
+
+@pytest.mark.parametrize("kind", ["missing", "corrupt", "rank", "layout", "nan", "pickle"])
+def test_bad_features(inputs, tmp_path, capsys, kind, monkeypatch):
+    case, p = inputs
+    monkeypatch.chdir(tmp_path)
+    feats, problem = _bad_features(kind, tmp_path, case)
+    out = tmp_path / "out"
+    rc = run(["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", feats, "--out", out] + FAST)
+    err = capsys.readouterr().err
+    assert rc != 0
+    assert str(feats) in err
+    if problem:
+        import re
+
+        assert re.search(problem, err), err
+    assert not out.exists()
+    assert not (tmp_path / "PWNED").exists()
+
+
+@pytest.mark.parametrize("kind", ["empty", "quads", "nan", "points"])
+def test_bad_mesh(inputs, tmp_path, capsys, kind):
+    case, p = inputs
+    m = tmp_path / "mesh.obj"
+    if kind == "empty":
+        m.write_text("# nothing here\n")
+    elif kind == "quads":
+        m.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n")
+    elif kind == "nan":
+        m.write_text("v 0 0 nan\nv 1 0 0\nv 1 1 0\nf 1 2 3\n")
+    else:
+        m.write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\n")
+    out = tmp_path / "out"
+    rc = run(["fit", "--mesh", m, "--camera", p["camera"], "--features", p["features"], "--out", out] + FAST)
+    err = capsys.readouterr().err
+    assert rc != 0 and str(m) in err and not out.exists()
+
+
+def test_camera_that_sees_nothing(inputs, tmp_path, capsys):
+    case, p = inputs
+    cam = json.loads(Path(p["camera"]).read_text())
+    cam["t"] = [0.0, 0.0, -5.0]  # the mesh is behind the camera
+    c = tmp_path / "behind.json"
+    c.write_text(json.dumps(cam))
+    out = tmp_path / "out"
+    rc = run(["fit", "--mesh", p["mesh"], "--camera", c, "--features", p["features"], "--out", out] + FAST)
+    err = capsys.readouterr().err
+    assert rc != 0 and str(c) in err and "sees none" in err and not out.exists()
+
+
+def test_failed_run_keeps_previous_output(inputs, tmp_path, capsys):
+    """A failing run neither deletes nor half-overwrites an existing output directory."""
+    case, p = inputs
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("old")
+    rc = run(["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", tmp_path / "x.npy",
+              "--out", out] + FAST)
+    assert rc != 0 and (out / "keep.txt").read_text() == "old"
+
+
+DATA = Path(os.environ.get("MD_CLASSIC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@pytest.mark.skipif(not (DATA / "bunny" / "data.obj").exists(),
+                    reason=f"shared data not found at {DATA} (set MD_CLASSIC_DATA)")
+def test_bunny_end_to_end(tmp_path):
+    """The torch repository's bunny with its params.json: synthetic features of a bend, CLI fit."""
+    from md_classic.camera import load_camera
+    from md_classic.io.mesh import normalize_like_reference
+    from md_classic.synthetic import feature_field, render_feature_video
+
+    V, F = load_mesh(DATA / "bunny" / "data.obj")
+    Vn, scale, offset = normalize_like_reference(V)
+    cam, normalise = load_camera(DATA / "bunny" / "params.json", image_size=(176, 320))
+    assert normalise
+    L = 4
+    ang = np.linspace(0, 0.25, L)
+    frames = []
+    for a in ang:  # bend the top of the bunny sideways, more with height
+        y = Vn[:, 1] - Vn[:, 1].min()
+        t = a * y / y.max()
+        c, s = np.cos(t), np.sin(t)
+        x = Vn[:, 0] * c - y * s
+        frames.append(np.stack([x, Vn[:, 0] * s + y * c + Vn[:, 1].min(), Vn[:, 2]], 1))
+    frames = np.stack(frames)
+    feats = render_feature_video(frames, F, feature_field(Vn, 8), cam, (22, 40), supersample=4)
+    fpath = tmp_path / "features.npy"
+    np.save(fpath, feats)
+    out = tmp_path / "bunny_out"
+    rc = run(["fit", "--mesh", DATA / "bunny" / "data.obj", "--camera", DATA / "bunny" / "params.json",
+              "--image-size", "176x320", "--features", fpath, "--out", out] + FAST)
+    assert rc == 0
+    r = np.load(out / "result.npz")
+    assert r["vertices"].shape[0] == L
+    # outputs are back in the user's coordinates: frame 0 is the input mesh
+    if r["vertices"].shape[1] == len(V):
+        assert np.abs(r["vertices"][0] - V).max() < 1e-4 * np.abs(V).max()
+    assert np.all(np.isfinite(r["fit_error"]))
