@@ -9,7 +9,6 @@ setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	$(BIN)/python -c "import md_classic._open3d, embreex, igl, trimesh, nlopt"
 	touch $@
@@ -17,7 +16,11 @@ $(VENV)/.installed: pyproject.toml
 demo: setup
 	$(BIN)/md-classic demo --out md_classic_demo
 
-test: setup
+$(VENV)/.torch: $(VENV)/.installed
+	$(BIN)/pip install --quiet -e '.[test,torch]'
+	touch $@
+
+test: setup $(VENV)/.torch
 	$(BIN)/python -m pytest -q
 
 bench: setup
