@@ -44,6 +44,30 @@ class FrameCast:
     background_sum: float
 
 
+class CastSet(dict):
+    """``{frame: FrameCast}`` for a window, with the frames' pixels stacked for batched evaluation.
+
+    ``stacked(frames, n_vertices)`` returns (rows, tri, dirs, s, gram, background_sum): the
+    foreground pixels of all frames in one array, ``tri`` indexing the [L_w * N, 3] stack of the
+    window's posed vertices. Cached, since the face ids are frozen between re-casts.
+    """
+
+    def stacked(self, frames, n_vertices: int, dirs: np.ndarray):
+        key = (tuple(int(f) for f in frames), n_vertices)
+        cache = self.__dict__.setdefault("_stacked", {})
+        if key not in cache:
+            cs = [self[int(l)] for l in frames]
+            tri = np.concatenate([c.tri + i * n_vertices for i, c in enumerate(cs)]) if cs else np.zeros((0, 3), np.int64)
+            cache[key] = (
+                tri,
+                np.concatenate([dirs[c.pixels] for c in cs]),
+                np.concatenate([c.s for c in cs]),
+                np.concatenate([c.gram for c in cs]),
+                float(sum(c.background_sum for c in cs)),
+            )
+        return cache[key]
+
+
 def unit_features(frame: np.ndarray) -> np.ndarray:
     """[A, h, w] feature frame -> [h*w, A] float32 unit-length pixel vectors (zeros stay zero)."""
     A = frame.shape[0]
@@ -105,11 +129,11 @@ class ReferenceObjective:
         self.n_casts += 1
         return FrameCast(pixels, faces, tri, s, self.gram[local], float(bd.sum() - bd[pixels].sum()))
 
-    def cast(self, params: np.ndarray, frames=None) -> dict[int, FrameCast]:
+    def cast(self, params: np.ndarray, frames=None) -> CastSet:
         """Face ids for each frame in ``frames`` (default all) at per-frame params [L, P]."""
         frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
         V = self.model.vertices(params[frames])
-        return {int(l): self.cast_frame(V[i], int(l)) for i, l in enumerate(frames)}
+        return CastSet({int(l): self.cast_frame(V[i], int(l)) for i, l in enumerate(frames)})
 
     # ------------------------------------------------------------------ objective
 
@@ -125,27 +149,29 @@ class ReferenceObjective:
         Lw = len(frames)
         V = self.model.vertices(P)  # [Lw, N, 3]
         if casts is None:
-            casts = {int(l): self.cast_frame(V[i], int(l)) for i, l in enumerate(frames)}
+            casts = CastSet({int(l): self.cast_frame(V[i], int(l)) for i, l in enumerate(frames)})
+        elif not isinstance(casts, CastSet):
+            casts = CastSet(casts)
         wt = self.weights
-        gV = np.zeros_like(V) if grad else None
+        N = V.shape[1]
         norm = wt.render / (Lw * self.h * self.w)
-        render_sum = 0.0
-        for i, l in enumerate(frames):
-            c = casts[int(l)]
-            if len(c.pixels) == 0:
-                render_sum += c.background_sum
-                continue
-            tri = V[i][c.tri]
-            d = self.dirs[c.pixels]
-            lam = ray_barycentrics(self.origin, d, tri)
-            cos = foreground_cosine(lam, c.s, c.gram)
-            render_sum += float(np.sum(1.0 - cos)) + c.background_sum
+        tri, dirs, s, gram, bg_sum = casts.stacked(frames, N, self.dirs)
+        Vflat = V.reshape(-1, 3)
+        render_sum = bg_sum
+        gV = np.zeros_like(Vflat) if grad else None
+        if len(tri):
+            tv = Vflat[tri]
+            lam = ray_barycentrics(self.origin, dirs, tv)
+            cos = foreground_cosine(lam, s, gram)
+            render_sum += float(np.sum(1.0 - cos))
             if grad:
-                g_lam = foreground_cosine_vjp(lam, c.s, c.gram, np.full(len(cos), -norm))
-                g_tri = ray_barycentrics_vjp(self.origin, d, tri, g_lam)
+                g_lam = foreground_cosine_vjp(lam, s, gram, np.full(len(cos), -norm))
+                g_tri = ray_barycentrics_vjp(self.origin, dirs, tv, g_lam)
+                flat = tri.ravel()
                 for k in range(3):
-                    gV[i, :, k] += np.bincount(c.tri.ravel(), weights=g_tri[:, :, k].ravel(),
-                                               minlength=V.shape[1])
+                    gV[:, k] = np.bincount(flat, weights=g_tri[:, :, k].ravel(), minlength=len(Vflat))
+        if grad:
+            gV = gV.reshape(V.shape)
         terms = {"render": norm * render_sum}
         z = V @ self.camera.R[2] + self.camera.t[2]  # [Lw, N] view depth
         terms["depth"] = losses.depth_loss(z, self.reference_delta, wt.depth)

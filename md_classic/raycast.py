@@ -24,6 +24,22 @@ from .camera import Camera, pixel_rays
 BACKENDS = ("open3d", "embreex")
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of [F, 3] arrays (np.cross's axis handling costs more here)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _triple_weights(d: np.ndarray, pa: np.ndarray, pb: np.ndarray, pc: np.ndarray) -> np.ndarray:
+    """[F, 3] unnormalised barycentrics d . (p_b x p_c), d . (p_c x p_a), d . (p_a x p_b)."""
+    return np.stack([np.einsum("fi,fi->f", d, _cross(pb, pc)),
+                     np.einsum("fi,fi->f", d, _cross(pc, pa)),
+                     np.einsum("fi,fi->f", d, _cross(pa, pb))], axis=1)
+
+
 @dataclass
 class FaceBuffer:
     """Per-pixel result of a ray cast (PyTorch3D's ``Fragments`` with one face per pixel).
@@ -102,10 +118,7 @@ def ray_barycentrics(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> n
     Returns [F, 3], summing to 1; inside the triangle all are >= 0.
     """
     p = tri - origin
-    pa, pb, pc = p[:, 0], p[:, 1], p[:, 2]
-    w = np.stack([np.einsum("fi,fi->f", dirs, np.cross(pb, pc)),
-                  np.einsum("fi,fi->f", dirs, np.cross(pc, pa)),
-                  np.einsum("fi,fi->f", dirs, np.cross(pa, pb))], axis=1)
+    w = _triple_weights(dirs, p[:, 0], p[:, 1], p[:, 2])
     return w / w.sum(axis=1, keepdims=True)
 
 
@@ -115,9 +128,7 @@ def ray_barycentrics_vjp(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray,
     p = tri - origin
     pa, pb, pc = p[:, 0], p[:, 1], p[:, 2]
     d = dirs
-    w = np.stack([np.einsum("fi,fi->f", d, np.cross(pb, pc)),
-                  np.einsum("fi,fi->f", d, np.cross(pc, pa)),
-                  np.einsum("fi,fi->f", d, np.cross(pa, pb))], axis=1)
+    w = _triple_weights(d, pa, pb, pc)
     S = w.sum(axis=1, keepdims=True)
     lam = w / S
     # lambda = w / S  =>  dL/dw_j = (g_j - g . lambda) / S
@@ -125,9 +136,9 @@ def ray_barycentrics_vjp(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray,
     ga, gb, gc = gw[:, 0:1], gw[:, 1:2], gw[:, 2:3]
     # d/dp of d . (p x q) is q x d for p and d x p for q
     g_tri = np.empty_like(p)
-    g_tri[:, 0] = gb * np.cross(d, pc) + gc * np.cross(pb, d)
-    g_tri[:, 1] = ga * np.cross(pc, d) + gc * np.cross(d, pa)
-    g_tri[:, 2] = ga * np.cross(d, pb) + gb * np.cross(pa, d)
+    g_tri[:, 0] = gb * _cross(d, pc) + gc * _cross(pb, d)
+    g_tri[:, 1] = ga * _cross(pc, d) + gc * _cross(d, pa)
+    g_tri[:, 2] = ga * _cross(d, pb) + gb * _cross(pa, d)
     return g_tri
 
 
