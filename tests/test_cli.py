@@ -198,3 +198,18 @@ def test_bunny_end_to_end(tmp_path):
     if r["vertices"].shape[1] == len(V):
         assert np.abs(r["vertices"][0] - V).max() < 1e-4 * np.abs(V).max()
     assert np.all(np.isfinite(r["fit_error"]))
+
+
+def test_reference_frame_option(inputs, tmp_path):
+    """--reference-frame pins that frame to the input mesh; features come from that frame."""
+    case, p = inputs
+    out = tmp_path / "out"
+    rc = run(["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"],
+              "--out", out, "--reference-frame", "3", "--no-preview"] + FAST)
+    assert rc == 0
+    r = np.load(out / "result.npz")
+    assert int(r["reference_frame"]) == 3
+    assert np.abs(r["vertices"][3] - case.vertices).max() < 1e-5
+    assert not (out / "preview.gif").exists()
+    assert run(["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"],
+                "--out", tmp_path / "o2", "--reference-frame", "99"] + FAST) == 2
