@@ -19,3 +19,20 @@ class InputError(ValueError):
         self.path = None if path is None else os.fspath(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
+
+
+def require_file(path, what: str, extensions) -> tuple[str, str]:
+    """Check that ``path`` is an existing file with a supported extension -> (path, ext).
+
+    what: the kind of file for messages ("features", "mesh"); extensions: lower-case suffixes.
+    """
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if not os.path.exists(path):
+        raise InputError(path, "file not found")
+    if os.path.isdir(path):
+        raise InputError(path, f"is a directory, expected a {what} file")
+    if ext not in extensions:
+        raise InputError(path, f"unsupported {what} file extension {ext or '(none)'!r} "
+                               f"(supported: {', '.join(extensions)})")
+    return path, ext

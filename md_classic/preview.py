@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
+import io
 
 import numpy as np
+
+from .io.atomic import atomic_write_bytes
 
 from ._open3d import o3d
 from .camera import Camera, pixel_rays
@@ -196,17 +198,7 @@ def write_preview_gif(path: str | os.PathLike, frames: np.ndarray, faces: np.nda
             panels.append(panel)
         images.append(Image.fromarray(np.concatenate(panels, axis=1)))
 
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
-                               prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=int(round(1000.0 / fps)), loop=0)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:],
+                   duration=int(round(1000.0 / fps)), loop=0)
+    atomic_write_bytes(path, buf.getvalue())

@@ -197,7 +197,7 @@ def test_missing_unknown_and_corrupt(tmp_path):
     with pytest.raises(InputError, match=r"gone\.npy: file not found"):
         load_features(tmp_path / "gone.npy")
     (tmp_path / "f.h5").write_bytes(b"x")
-    with pytest.raises(InputError, match=r"f\.h5: unknown features file extension '\.h5'"):
+    with pytest.raises(InputError, match=r"f\.h5: unsupported features file extension '\.h5'"):
         load_features(tmp_path / "f.h5")
     (tmp_path / "bad.npy").write_bytes(b"not an npy file at all")
     with pytest.raises(InputError, match=r"bad\.npy: corrupt or unreadable \.npy file"):

@@ -120,7 +120,7 @@ def test_file_level_errors(tmp_path):
     with pytest.raises(InputError, match=r"missing\.obj: file not found"):
         load_mesh(tmp_path / "missing.obj")
     (tmp_path / "m.fbx").write_text("x")
-    with pytest.raises(InputError, match=r"m\.fbx: unsupported mesh format '\.fbx'"):
+    with pytest.raises(InputError, match=r"m\.fbx: unsupported mesh file extension '\.fbx'"):
         load_mesh(tmp_path / "m.fbx")
     (tmp_path / "bin.obj").write_bytes(b"\x00\x01\x02garbage")
     with pytest.raises(InputError, match=r"bin\.obj: unreadable \.obj file"):

@@ -12,7 +12,7 @@ import zipfile
 
 import numpy as np
 
-from md_classic.errors import InputError
+from md_classic.errors import InputError, require_file
 from md_classic.io.safe_pickle import load_torch_file, zip_member_data_offset
 from md_classic.io.safetensors import load_safetensors
 
@@ -156,15 +156,7 @@ def load_features(path: str | os.PathLike, *, n_frames: int | None = None,
     float64 input is converted to float32; bfloat16 arrives as float32. Every frame is
     checked for NaN/inf. Any problem raises one InputError naming the file.
     """
-    path = os.fspath(path)
-    ext = os.path.splitext(path)[1].lower()
-    if not os.path.exists(path):
-        raise InputError(path, "file not found")
-    if os.path.isdir(path):
-        raise InputError(path, "is a directory, expected a features file")
-    if ext not in SUPPORTED_EXTENSIONS:
-        raise InputError(path, f"unknown features file extension {ext or '(none)'!r} "
-                               f"(supported: {', '.join(SUPPORTED_EXTENSIONS)})")
+    path, ext = require_file(path, "features", SUPPORTED_EXTENSIONS)
     if ext == ".npy":
         x = _load_npy(path, mmap)
     elif ext == ".npz":

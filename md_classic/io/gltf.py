@@ -18,9 +18,10 @@ import base64
 import json
 import os
 import struct
-import tempfile
 
 import numpy as np
+
+from .atomic import atomic_write_bytes
 
 GLB_MAGIC = 0x46546C67  # b"glTF" little-endian
 GLB_VERSION = 2
@@ -129,19 +130,7 @@ def _check_animation(frames: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
 
 def _atomic_write(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same directory (no half-written files)."""
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
-                               prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write_bytes(path, data)
 
 
 def write_morph_glb(path: str | os.PathLike, frames: np.ndarray, faces: np.ndarray,

@@ -11,7 +11,7 @@ import re
 
 import numpy as np
 
-from md_classic.errors import InputError
+from md_classic.errors import InputError, require_file
 from md_classic.io.atomic import atomic_write_text
 
 TRIMESH_EXTENSIONS = (".ply", ".off", ".stl", ".glb", ".gltf")
@@ -144,15 +144,7 @@ def load_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     processing (glTF scenes are flattened into world space). Every problem raises one
     InputError naming the file.
     """
-    path = os.fspath(path)
-    ext = os.path.splitext(path)[1].lower()
-    if not os.path.exists(path):
-        raise InputError(path, "file not found")
-    if os.path.isdir(path):
-        raise InputError(path, "is a directory, expected a mesh file")
-    if ext not in SUPPORTED_EXTENSIONS:
-        raise InputError(path, f"unsupported mesh format {ext or '(none)'!r} "
-                               f"(supported: {', '.join(SUPPORTED_EXTENSIONS)})")
+    path, ext = require_file(path, "mesh", SUPPORTED_EXTENSIONS)
     if ext == ".obj":
         try:
             with open(path, "rb") as fh:
