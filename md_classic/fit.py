@@ -18,11 +18,13 @@ from .basis import cosine_basis, default_n_basis
 from .camera import Camera, load_camera
 from .errors import InputError
 from .losses import LossWeights
-from .objective import ReferenceObjective, unit_features
-from .optimize import OptimizeOptions, minimize_frozen
+from .correspond import UnitFrames, match_vertices
+from .objective import CorrespondenceObjective, ReferenceObjective, unit_features
+from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
 from .reproject import reproject_reference
 
 MODELS = ("njf",)
+OBJECTIVES = ("correspondence", "reference")
 
 
 @dataclass
@@ -33,7 +35,7 @@ class FitResult:
     actually fitted (the input's faces, in input vertex order, when no preprocessing happened);
     params: [L, P] per-frame model parameters (fitting frame); fit_error: [L] mean 1 - cos on
     each frame's rendered foreground; loss / terms: the exact reference objective at the result
-    (all frames); fit_vertices: [L, N, 3] in the fitting frame, seen by ``camera`` (video
+    (all frames, whichever objective was minimised); fit_vertices: [L, N, 3] in the fitting frame, seen by ``camera`` (video
     resolution). history: exact objective after each accepted step; timings: seconds per stage.
     """
 
@@ -57,6 +59,7 @@ class FitResult:
     interrupted: bool = False
     message: str = ""
     param_groups: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
 
     def report(self) -> dict:
         """The JSON-serialisable summary written as ``report.json``."""
@@ -80,6 +83,7 @@ class FitResult:
             "param_groups": self.param_groups,
             "interrupted": self.interrupted,
             "message": self.message,
+            **self.extra,
         }
 
     def save(self, out_dir, fps: float = 16.0, preview: bool = True, extra=None) -> str:
@@ -151,7 +155,9 @@ def _check_layout(feats: np.ndarray, cam: Camera, features_name) -> None:
 def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         image_size: tuple[int, int] | None = None, weights: LossWeights | dict | None = None,
         n_basis: int | None = None, options: OptimizeOptions | None = None,
-        max_vertices: int = 8000, backend: str = "open3d", progress: bool = True) -> FitResult:
+        max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
+        objective: str = "reference", smooth_options: SmoothOptions | None = None,
+        match_weight: float = 1.0) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -160,12 +166,18 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     features: a feature file path or an array [L, A, h, w];
     model: animation model (``"njf"``); reference_frame: the frame the mesh's pose matches;
     image_size: the video resolution (H, W) for ``params.json`` cameras (default 704x1280);
-    weights: loss weights (default: the torch code's); n_basis: temporal basis size.
+    weights: loss weights (default: the torch code's); n_basis: temporal basis size;
+    objective: ``"reference"`` (default for now) or ``"correspondence"`` (match vertices by feature, fit a robust
+    reprojection loss plus the reference regularisers); ``"reference"`` is the torch objective,
+    minimised with frozen face ids and re-casts; ``options`` configures it). Either way the
+    result reports the exact reference objective.
     """
     t_start = time.perf_counter()
     timings = {}
     if model not in MODELS:
         raise InputError(None, f"unknown model {model!r}; available: {', '.join(MODELS)}")
+    if objective not in OBJECTIVES:
+        raise InputError(None, f"unknown objective {objective!r}; available: {', '.join(OBJECTIVES)}")
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
     V_in, F_in, mesh_name, cam_video, normalise, camera_name, feats, features_name = \
@@ -207,18 +219,34 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         raise InputError(camera_name, "the camera sees too little of the mesh: no face has all "
                                       "three vertices visible")
     cam_feat = cam_video.scaled((h, w))
-    objective = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend)
+    ref_obj = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend)
     timings["reprojection"] = time.perf_counter() - t
 
-    t = time.perf_counter()
     K = default_n_basis(L) if n_basis is None else int(n_basis)
     B = cosine_basis(L, K, reference_frame)
-    res = minimize_frozen(objective, B, options, progress=progress)
-    timings["optimisation"] = time.perf_counter() - t
+    extra = {}
+    if objective == "correspondence":
+        t = time.perf_counter()
+        matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
+                                 reference_frame)
+        timings["matching"] = time.perf_counter() - t
+        t = time.perf_counter()
+        corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight)
+        res = minimize_smooth(corr, B, smooth_options, progress=progress)
+        timings["optimisation"] = time.perf_counter() - t
+        extra = {"objective": "correspondence", "correspondence_loss": res.fun,
+                 "correspondence_terms": res.terms, "match_stats": matches.stats()}
+        res.fun, res.terms = ref_obj.value(res.params)
+        res.n_casts = ref_obj.n_casts
+    else:
+        t = time.perf_counter()
+        res = minimize_frozen(ref_obj, B, options, progress=progress)
+        timings["optimisation"] = time.perf_counter() - t
+        extra = {"objective": "reference"}
 
     t = time.perf_counter()
     fit_vertices = anim.vertices(res.params)
-    fit_error = objective.fit_error(res.params)
+    fit_error = ref_obj.fit_error(res.params)
     vertices = ((fit_vertices - offset) / scale).astype(np.float32)
     timings["finalise"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
@@ -230,4 +258,5 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         timings=timings, preprocessing=list(prepared.notes), normalization=normalization,
         interrupted=res.interrupted, message=res.message,
         param_groups=[{"name": g.name, "start": g.start, "stop": g.stop} for g in anim.groups],
+        extra=extra,
     )

@@ -76,6 +76,39 @@ def unit_features(frame: np.ndarray) -> np.ndarray:
     return x / np.maximum(n, EPS)
 
 
+def regularizers(model: AnimationModel, P: np.ndarray, V: np.ndarray, camera: Camera,
+                 reference_delta: np.ndarray, weights: LossWeights, grad: bool = True):
+    """The reference's depth, smoothness, fidelity (and NJF Jacobian) terms over a window.
+
+    P: [Lw, P] window parameters; V: [Lw, N, 3] their posed vertices.
+    Returns (terms dict, dL/dV [Lw, N, 3] or None, dL/dP [Lw, P] or None).
+    """
+    z = V @ camera.R[2] + camera.t[2]  # [Lw, N] view depth
+    groups = model.groups
+    terms = {"depth": losses.depth_loss(z, reference_delta, weights.depth),
+             "smooth": losses.smoothness_loss(P, groups, weights.smooth),
+             "fidelity": losses.fidelity_loss(P, groups, weights.fidelity)}
+    jg = model.jacobian_group
+    if jg is not None:
+        terms["jacobian"] = losses.jacobian_loss(P, model.group(jg), weights.jacobian)
+    if not grad:
+        return terms, None, None
+    gz = losses.depth_loss_vjp(z, reference_delta, weights.depth)
+    gV = gz[..., None] * camera.R[2]
+    gP = losses.smoothness_loss_vjp(P, groups, weights.smooth)
+    gP += losses.fidelity_loss_vjp(P, groups, weights.fidelity)
+    if jg is not None:
+        gP += losses.jacobian_loss_vjp(P, model.group(jg), weights.jacobian)
+    return terms, gV, gP
+
+
+def reference_depth_delta(model: AnimationModel, camera: Camera) -> np.ndarray:
+    """[N] ``mean(z^0) - z^0_n``: the reference pose's relative view depths (depth term)."""
+    rest = model.vertices(model.p_init[None])[0]
+    z0 = rest @ camera.R[2] + camera.t[2]
+    return z0.mean() - z0
+
+
 class ReferenceObjective:
     """The torch implementation's objective for one mesh, camera and feature video.
 
@@ -106,9 +139,7 @@ class ReferenceObjective:
         for l in range(self.n_frames):
             t = unit_features(features[l])
             self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t, dtype=np.float64)
-        rest = model.vertices(model.p_init[None])[0]
-        z0 = rest @ camera.R[2] + camera.t[2]
-        self.reference_delta = z0.mean() - z0
+        self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
         self.n_casts = 0
 
@@ -173,25 +204,13 @@ class ReferenceObjective:
         if grad:
             gV = gV.reshape(V.shape)
         terms = {"render": norm * render_sum}
-        z = V @ self.camera.R[2] + self.camera.t[2]  # [Lw, N] view depth
-        terms["depth"] = losses.depth_loss(z, self.reference_delta, wt.depth)
-        groups = self.model.groups
-        terms["smooth"] = losses.smoothness_loss(P, groups, wt.smooth)
-        terms["fidelity"] = losses.fidelity_loss(P, groups, wt.fidelity)
-        jg = self.model.jacobian_group
-        if jg is not None:
-            terms["jacobian"] = losses.jacobian_loss(P, self.model.group(jg), wt.jacobian)
+        reg, gV_reg, gP_reg = regularizers(self.model, P, V, self.camera, self.reference_delta, wt, grad)
+        terms.update(reg)
         value = float(sum(terms.values()))
         self.n_evaluations += 1
         if not grad:
             return value, None, terms
-        gz = losses.depth_loss_vjp(z, self.reference_delta, wt.depth)
-        gV += gz[..., None] * self.camera.R[2]
-        gP = self.model.vertices_vjp(P, gV)
-        gP += losses.smoothness_loss_vjp(P, groups, wt.smooth)
-        gP += losses.fidelity_loss_vjp(P, groups, wt.fidelity)
-        if jg is not None:
-            gP += losses.jacobian_loss_vjp(P, self.model.group(jg), wt.jacobian)
+        gP = self.model.vertices_vjp(P, gV + gV_reg) + gP_reg
         G = np.zeros_like(params, dtype=np.float64)
         G[frames] = gP
         return value, G, terms
@@ -213,3 +232,53 @@ class ReferenceObjective:
             else:
                 out[l] = np.nan
         return out
+
+
+class CorrespondenceObjective:
+    """Robust reprojection of matched vertices plus the reference regularisers (smooth in p).
+
+    ``L = w_c * mean_w rho(|pi(V^l_n) - m^l_n| / sigma) + L_depth + L_smooth + L_fidelity
+    (+ L_jacobian)``, the mean weighted by the match confidences over the window's frames.
+    matches: :class:`~md_classic.correspond.Matches` in feature pixels of ``camera``.
+    """
+
+    def __init__(self, model: AnimationModel, camera: Camera, matches, weights: LossWeights | None = None,
+                 match_weight: float = 1.0, robust: str = "huber", scale: float = 1.0):
+        self.model = model
+        self.camera = camera
+        self.matches = matches
+        self.weights = weights or LossWeights()
+        self.match_weight = float(match_weight)
+        self.robust = robust
+        self.scale = float(scale)
+        self.n_frames = matches.uv.shape[0]
+        self.reference_delta = reference_depth_delta(model, camera)
+        self.n_evaluations = 0
+
+    def value_and_grad(self, params: np.ndarray, frames=None, grad: bool = True):
+        """Objective over ``frames`` (default all) at params [L, P] -> (value, grad [L, P], terms)."""
+        from .camera import project, project_vjp
+        from .correspond import reprojection_loss, reprojection_loss_vjp
+
+        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
+        P = params[frames]
+        V = self.model.vertices(P)
+        idx = self.matches.vertices
+        X = V[:, idx]
+        uv, _ = project(X, self.camera)
+        tgt, wgt = self.matches.uv[frames], self.matches.weight[frames]
+        terms = {"matches": self.match_weight * reprojection_loss(uv, tgt, wgt, self.robust, self.scale)}
+        reg, gV_reg, gP_reg = regularizers(self.model, P, V, self.camera, self.reference_delta,
+                                           self.weights, grad)
+        terms.update(reg)
+        value = float(sum(terms.values()))
+        self.n_evaluations += 1
+        if not grad:
+            return value, None, terms
+        g_uv = reprojection_loss_vjp(uv, tgt, wgt, self.robust, self.scale, self.match_weight)
+        gV = gV_reg
+        gV[:, idx] += project_vjp(X, self.camera, g_uv)
+        gP = self.model.vertices_vjp(P, gV) + gP_reg
+        G = np.zeros_like(params, dtype=np.float64)
+        G[frames] = gP
+        return value, G, terms

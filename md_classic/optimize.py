@@ -148,3 +148,88 @@ def minimize_frozen(objective: ReferenceObjective, basis: np.ndarray,
     bar.close()
     return OptimizeResult(best, params_of(best), best_val, best_terms, objective.n_evaluations,
                           objective.n_casts, history, stages, interrupted, message)
+
+
+@dataclass
+class SmoothOptions:
+    """Schedule of the correspondence fit: (robust penalty, L-BFGS iterations) in order."""
+
+    schedule: tuple = (("huber", 150), ("geman_mcclure", 150))
+    time_limit: float | None = None
+
+
+def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None = None,
+                    progress: bool = True, start: np.ndarray | None = None) -> OptimizeResult:
+    """L-BFGS-B over basis coefficients [K, P] of a smooth objective (no ray casting inside).
+
+    ``objective.robust`` is switched along ``options.schedule`` (Huber first, then a
+    redescending penalty); each stage starts from the previous one's result.
+    """
+    opt = options or SmoothOptions()
+    model = objective.model
+    p_init = model.p_init.astype(np.float64)
+    K, P = basis.shape[1], p_init.shape[0]
+    t0 = time.perf_counter()
+    total = sum(it for _, it in opt.schedule)
+    bar = Progress(total=total, enabled=progress)
+    coeffs = np.zeros((K, P)) if start is None else start.copy()
+    history, stages = [], []
+    state = {"done": 0, "best": None, "best_val": np.inf, "stage": ""}
+    interrupted, message = False, "converged"
+
+    class _TimeUp(Exception):
+        pass
+
+    def fun(x):
+        c = x.reshape(K, P)
+        v, g, _ = objective.value_and_grad(expand(basis, c, p_init))
+        return v, expand_vjp(basis, g).ravel()
+
+    def callback(xk):
+        state["done"] += 1
+        bar.update(state["done"], stage=state["stage"], loss=state.get("last"))
+        if opt.time_limit is not None and time.perf_counter() - t0 > opt.time_limit:
+            raise _TimeUp
+
+    try:
+        for si, (robust, iters) in enumerate(opt.schedule, 1):
+            if K == 0:
+                break
+            objective.robust = robust
+            state["stage"] = f"matches {si}/{len(opt.schedule)} ({robust})"
+            st = time.perf_counter()
+            ev0 = objective.n_evaluations
+
+            def fun_tracked(x):
+                v, g = fun(x)
+                state["last"] = v
+                if v < state["best_val"]:
+                    state["best_val"], state["best"] = v, x.copy()
+                return v, g
+
+            state["best_val"], state["best"] = np.inf, None
+            try:
+                res = minimize(fun_tracked, coeffs.ravel(), jac=True, method="L-BFGS-B", callback=callback,
+                               options={"maxiter": iters, "maxcor": 20})
+                coeffs = res.x.reshape(K, P)
+            except _TimeUp:
+                coeffs = state["best"].reshape(K, P)
+                message = "time limit reached"
+            v, _, terms = objective.value_and_grad(expand(basis, coeffs, p_init), grad=False)
+            history.append({"time": time.perf_counter() - t0, "evaluations": objective.n_evaluations,
+                            "loss": v, "stage": robust})
+            stages.append({"stage": state["stage"], "robust": robust, "loss": v, "terms": terms,
+                           "evaluations": objective.n_evaluations - ev0, "seconds": time.perf_counter() - st})
+            state["done"] = sum(it for _, it in opt.schedule[:si])
+            bar.update(state["done"], stage=state["stage"] + " done", loss=v, force=True)
+            if message == "time limit reached":
+                break
+    except KeyboardInterrupt:
+        interrupted, message = True, "interrupted; best result so far kept"
+        if state["best"] is not None:
+            coeffs = state["best"].reshape(K, P)
+    bar.close()
+    params = expand(basis, coeffs, p_init)
+    v, _, terms = objective.value_and_grad(params, grad=False)
+    return OptimizeResult(coeffs, params, v, terms, objective.n_evaluations, 0, history, stages,
+                          interrupted, message)

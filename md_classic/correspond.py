@@ -1,0 +1,205 @@
+"""Semantic correspondences: every reference-visible vertex matched into every frame by feature.
+
+Video-diffusion features are semantic: a point of the object keeps (roughly) its feature as it
+moves. So instead of descending the render loss, md_classic's default fit first *matches* each
+vertex into each frame and then fits the pose to those 2-D matches (``objective.py``,
+:class:`~md_classic.objective.CorrespondenceObjective`). Matching (per frame l):
+
+1. score of vertex n at target pixel p = cos(a_n, t_p) over the whole feature map; because a_n
+   is a bilinear mix of reference pixels, scores are computed once per reference footprint pixel
+   (``C = F_ref[footprint] @ T_l``) and mixed, which is exact;
+2. the integer argmax is refined to sub-pixel by a 3x3 soft-argmax;
+3. forward-backward check: the matched target feature, matched back into the reference frame's
+   footprint, must land within ``fb_threshold`` feature pixels of the vertex's own projection;
+4. confidence weight ``cos^4`` of the match.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .camera import Camera, project
+from .render import EPS
+
+
+@dataclass
+class Matches:
+    """Correspondences of the reference-visible vertices in every frame.
+
+    vertices: [n] indices of the matched (reference-visible) vertices;
+    uv: [L, n, 2] matched positions in feature-pixel coordinates (u right, v down, centres +0.5);
+    weight: [L, n] confidence (cos^4), zero for rejected matches (failed check);
+    cos: [L, n] cosine of the vertex feature and the target at the match;
+    fb_error: [L, n] forward-backward distance in feature pixels;
+    reference_uv: [n, 2] the vertices' projections in the reference frame.
+    """
+
+    vertices: np.ndarray
+    uv: np.ndarray
+    weight: np.ndarray
+    cos: np.ndarray
+    fb_error: np.ndarray
+    reference_uv: np.ndarray
+
+    def stats(self) -> list[dict]:
+        """Per-frame match statistics: share of vertices kept, median cosine and fb error."""
+        out = []
+        for l in range(self.uv.shape[0]):
+            keep = self.weight[l] > 0
+            out.append({"frame": l, "inlier_share": float(keep.mean()) if keep.size else 0.0,
+                        "median_cos": float(np.median(self.cos[l][keep])) if keep.any() else float("nan"),
+                        "median_fb_px": float(np.median(self.fb_error[l][keep])) if keep.any() else float("nan")})
+        return out
+
+
+def bilinear_weights(xy: np.ndarray, size: tuple[int, int]) -> sp.csr_matrix:
+    """[n, h*w] sparse bilinear interpolation weights at pixel-index coordinates xy [n, 2].
+
+    Taps outside the map get no weight (zero padding, as grid_sample).
+    """
+    h, w = size
+    x0, y0 = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    rows, cols, vals = [], [], []
+    n = len(xy)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            yy, xx = y0 + dy, x0 + dx
+            ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w) & (wy * wx > 0)
+            rows.append(np.flatnonzero(ok))
+            cols.append((yy * w + xx)[ok])
+            vals.append((wy * wx)[ok])
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(n, h * w))
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    out = mask.copy()
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            out |= np.roll(np.roll(mask, dy, 0), dx, 1)
+    return out
+
+
+def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
+                   unit_frames, reference_frame: int, *, fb_threshold: float = 1.5,
+                   temperature: float = 0.02, chunk: int = 2048) -> Matches:
+    """Match the reference-visible vertices into every frame.
+
+    vertices: [N, 3] mesh in the reference pose; visible: [N] bool (reference visibility);
+    camera: the camera at feature resolution (h, w); unit_frames: callable ``l -> [h*w, A]``
+    unit-length target features of frame l; reference_frame: index of the reference frame.
+    """
+    h, w = camera.image_size
+    idx = np.flatnonzero(visible)
+    uv_ref, _ = project(np.asarray(vertices, np.float64)[idx], camera)
+    xy = uv_ref - 0.5  # pixel-index coordinates
+    Wv = bilinear_weights(xy, (h, w))  # [n, h*w]
+    # Reference pixels that vertices sample from, plus a margin for the backward match.
+    used = np.zeros(h * w, dtype=bool)
+    used[Wv.indices] = True
+    support = np.flatnonzero(_dilate(used.reshape(h, w), 2).ravel())
+    Wv = Wv[:, support].tocsr()  # [n, q]
+    ref = unit_frames(reference_frame)[support].astype(np.float32)  # [q, A]
+    a = np.asarray(Wv @ ref)  # [n, A] the vertex features (before normalisation)
+    a_norm = np.maximum(np.linalg.norm(a, axis=1), EPS)
+    sup_xy = np.stack([support % w, support // w], axis=1).astype(np.float64)
+    L = _n_frames(unit_frames)
+    n = len(idx)
+    uv = np.zeros((L, n, 2))
+    cos = np.zeros((L, n))
+    fb = np.zeros((L, n))
+    gy, gx = np.mgrid[-1:2, -1:2]
+    offsets = np.stack([gx.ravel(), gy.ravel()], 1)  # [9, 2]
+    for l in range(L):
+        if l == reference_frame:
+            uv[l], cos[l], fb[l] = uv_ref, 1.0, 0.0
+            continue
+        T = unit_frames(l).astype(np.float32)  # [h*w, A]
+        C = ref @ T.T  # [q, h*w] pixel-to-pixel cosines
+        back = np.argmax(C, axis=0)  # best reference support pixel for every target pixel
+        for s in range(0, n, chunk):
+            e = min(s + chunk, n)
+            S = np.asarray(Wv[s:e] @ C)  # [c, h*w] unnormalised vertex scores
+            best = np.argmax(S, axis=1)
+            bx, by = best % w, best // w
+            rows = np.arange(e - s)
+            smax = S[rows, best]
+            # 3x3 soft-argmax around the integer maximum (cosine units / temperature)
+            nx = np.clip(bx[:, None] + offsets[None, :, 0], 0, w - 1)
+            ny = np.clip(by[:, None] + offsets[None, :, 1], 0, h - 1)
+            nb = S[rows[:, None], ny * w + nx] / a_norm[s:e, None]
+            wts = np.exp((nb - nb.max(axis=1, keepdims=True)) / temperature)
+            wts /= wts.sum(axis=1, keepdims=True)
+            uv[l, s:e, 0] = np.sum(wts * nx, axis=1) + 0.5
+            uv[l, s:e, 1] = np.sum(wts * ny, axis=1) + 0.5
+            cos[l, s:e] = smax / a_norm[s:e]
+            q = back[best]
+            fb[l, s:e] = np.linalg.norm(sup_xy[q] - xy[s:e], axis=1)
+    weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
+    weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information
+    return Matches(idx, uv, weight, cos, fb, uv_ref)
+
+
+def _n_frames(unit_frames) -> int:
+    n = getattr(unit_frames, "n_frames", None)
+    if n is None:
+        raise TypeError("unit_frames must expose n_frames")
+    return int(n)
+
+
+class UnitFrames:
+    """``l -> [h*w, A]`` unit-length features of frame l from a [L, A, h, w] (maybe mmapped) video."""
+
+    def __init__(self, features: np.ndarray):
+        self.features = features
+        self.n_frames = features.shape[0]
+
+    def __call__(self, l: int) -> np.ndarray:
+        from .objective import unit_features
+
+        return unit_features(self.features[l])
+
+
+# ------------------------------------------------------------------ robust reprojection loss
+
+def huber(e2: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Huber penalty of squared residual norms e2 -> (rho, d rho / d e2)."""
+    e = np.sqrt(e2)
+    quad = e <= scale
+    rho = np.where(quad, 0.5 * e2, scale * (e - 0.5 * scale))
+    drho = np.where(quad, 0.5, 0.5 * scale / np.maximum(e, 1e-12))
+    return rho, drho
+
+
+def geman_mcclure(e2: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Geman-McClure penalty ``(s^2 / 2) e^2 / (e^2 + s^2)`` -> (rho, d rho / d e2)."""
+    s2 = scale * scale
+    rho = 0.5 * s2 * e2 / (e2 + s2)
+    drho = 0.5 * s2 * s2 / (e2 + s2) ** 2
+    return rho, drho
+
+
+ROBUST = {"huber": huber, "geman_mcclure": geman_mcclure, "l2": lambda e2, s=1.0: (0.5 * e2, 0.5 + 0 * e2)}
+
+
+def reprojection_loss(uv: np.ndarray, target: np.ndarray, weight: np.ndarray, robust: str = "huber",
+                      scale: float = 1.0) -> float:
+    """Weighted mean robust penalty of reprojection residuals.
+
+    uv, target: [L, n, 2] projected and matched positions (pixels); weight: [L, n].
+    """
+    e2 = np.sum((uv - target) ** 2, axis=-1)
+    rho, _ = ROBUST[robust](e2, scale)
+    return float(np.sum(weight * rho) / max(weight.sum(), 1e-12))
+
+
+def reprojection_loss_vjp(uv: np.ndarray, target: np.ndarray, weight: np.ndarray,
+                          robust: str = "huber", scale: float = 1.0, g: float = 1.0) -> np.ndarray:
+    """Gradient of :func:`reprojection_loss` w.r.t. ``uv``: [L, n, 2]."""
+    r = uv - target
+    e2 = np.sum(r ** 2, axis=-1)
+    _, drho = ROBUST[robust](e2, scale)
+    return (g * 2.0 * weight * drho / max(weight.sum(), 1e-12))[..., None] * r
