@@ -157,7 +157,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         n_basis: int | None = None, options: OptimizeOptions | None = None,
         max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
         objective: str = "reference", smooth_options: SmoothOptions | None = None,
-        match_weight: float = 1.0) -> FitResult:
+        match_weight: float = 1.0, isometry_weight: float = 0.0) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -231,7 +231,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
                                  reference_frame)
         timings["matching"] = time.perf_counter() - t
         t = time.perf_counter()
-        corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight)
+        corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight,
+                                       isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         timings["optimisation"] = time.perf_counter() - t
         extra = {"objective": "correspondence", "correspondence_loss": res.fun,

@@ -115,3 +115,31 @@ def jacobian_loss_vjp(params: np.ndarray, group: ParamGroup, weight: float,
     gd = g * weight * (2 * d + _sign(d)) / (2 * d.size)
     out[:, group.slice] = gd.reshape(params.shape[0], -1)
     return out
+
+
+def isometry_loss(params: np.ndarray, group: ParamGroup, normals: np.ndarray, weight: float) -> float:
+    """NJF isometry prior ``w * mean_i |(J_i P_i)^T (J_i P_i) - P_i|_F^2``, P_i = I - n_i n_i^T.
+
+    Unlike the reference's ``J - I`` term it does not penalise rotating a face, only stretching
+    it within its tangent plane, so bends cost nothing (used by the correspondence fit).
+    params: [L, P]; normals: [M, 3] unit rest-face normals.
+    """
+    J = params[:, group.slice].reshape(params.shape[0], -1, 3, 3)
+    Pm = np.eye(3) - normals[:, :, None] * normals[:, None, :]
+    M = J @ Pm
+    D = np.swapaxes(M, -1, -2) @ M - Pm
+    return float(weight * np.mean(np.sum(D ** 2, axis=(-1, -2))))
+
+
+def isometry_loss_vjp(params: np.ndarray, group: ParamGroup, normals: np.ndarray, weight: float,
+                      g: float = 1.0) -> np.ndarray:
+    """Gradient of :func:`isometry_loss` w.r.t. ``params``: [L, P]."""
+    L = params.shape[0]
+    J = params[:, group.slice].reshape(L, -1, 3, 3)
+    Pm = np.eye(3) - normals[:, :, None] * normals[:, None, :]
+    M = J @ Pm
+    D = np.swapaxes(M, -1, -2) @ M - Pm
+    gJ = g * weight * 4.0 * (M @ D) @ Pm / (L * J.shape[1])
+    out = np.zeros_like(params)
+    out[:, group.slice] = gJ.reshape(L, -1)
+    return out

@@ -243,8 +243,15 @@ class CorrespondenceObjective:
     """
 
     def __init__(self, model: AnimationModel, camera: Camera, matches, weights: LossWeights | None = None,
-                 match_weight: float = 1.0, robust: str = "huber", scale: float = 1.0):
+                 match_weight: float = 1.0, robust: str = "huber", scale: float = 1.0,
+                 isometry_weight: float = 0.0):
         self.model = model
+        self.isometry_weight = float(isometry_weight)
+        self._normals = None
+        if self.isometry_weight and model.jacobian_group is not None:
+            v, f = model.rest_vertices, model.faces
+            n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+            self._normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
         self.camera = camera
         self.matches = matches
         self.weights = weights or LossWeights()
@@ -271,10 +278,15 @@ class CorrespondenceObjective:
         reg, gV_reg, gP_reg = regularizers(self.model, P, V, self.camera, self.reference_delta,
                                            self.weights, grad)
         terms.update(reg)
+        if self._normals is not None:
+            jgrp = self.model.group(self.model.jacobian_group)
+            terms["isometry"] = losses.isometry_loss(P, jgrp, self._normals, self.isometry_weight)
         value = float(sum(terms.values()))
         self.n_evaluations += 1
         if not grad:
             return value, None, terms
+        if self._normals is not None:
+            gP_reg = gP_reg + losses.isometry_loss_vjp(P, jgrp, self._normals, self.isometry_weight)
         g_uv = reprojection_loss_vjp(uv, tgt, wgt, self.robust, self.scale, self.match_weight)
         gV = gV_reg
         gV[:, idx] += project_vjp(X, self.camera, g_uv)
