@@ -28,7 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     f = sub.add_parser("fit", help="fit an animation to a feature video")
     f.add_argument("--mesh", required=True, help="mesh file (.obj keeps vertex order; .ply/.off/.stl/.glb)")
-    f.add_argument("--model", default="njf", choices=["njf"], help="animation model (default njf)")
+    f.add_argument("--model", default="njf", choices=["njf", "skin", "smpl", "smal", "flame"],
+                   help="animation model: njf (any mesh, default), skin (rigged .glb/.gltf), "
+                        "smpl/smal/flame (official model file as --mesh)")
+    f.add_argument("--objective", default=None, choices=["reference", "correspondence"],
+                   help="what to minimise (default: the best measured for the model, see README)")
+    f.add_argument("--betas", default=None,
+                   help="shape coefficients for smpl/smal/flame: comma-separated numbers or a .npy file")
     f.add_argument("--camera", required=True,
                    help="camera JSON: torch params.json (dist, elev, azim_offset, y_offset) or "
                         '{"convention": "opencv", K, R, t, image_size}')
@@ -65,7 +71,22 @@ def _run_fit(args) -> int:
     size = parse_image_size(args.image_size) if args.image_size else None
     opts = OptimizeOptions(n_stages=args.stages, inner_iterations=args.inner_iterations,
                            max_recasts=args.max_recasts, time_limit=args.time_limit)
-    result = fit(args.mesh, args.camera, args.features, model=args.model,
+    betas = None
+    if args.betas:
+        import numpy as np
+
+        if args.betas.endswith(".npy"):
+            try:
+                betas = np.load(args.betas, allow_pickle=False).ravel()
+            except (OSError, ValueError) as e:
+                raise InputError(args.betas, f"cannot read betas ({e})") from None
+        else:
+            try:
+                betas = np.array([float(x) for x in args.betas.split(",") if x.strip()])
+            except ValueError:
+                raise InputError(None, f"--betas must be numbers or a .npy file, got {args.betas!r}") from None
+    kw = {} if args.objective is None else {"objective": args.objective}
+    result = fit(args.mesh, args.camera, args.features, model=args.model, betas=betas, **kw,
                  reference_frame=args.reference_frame, image_size=size, weights=args.weights,
                  n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
                  backend=args.backend, progress=not args.quiet)

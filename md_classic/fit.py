@@ -23,7 +23,7 @@ from .objective import CorrespondenceObjective, ReferenceObjective, unit_feature
 from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
 from .reproject import reproject_reference
 
-MODELS = ("njf",)
+from .models.build import MODELS
 OBJECTIVES = ("correspondence", "reference")
 
 
@@ -60,6 +60,9 @@ class FitResult:
     message: str = ""
     param_groups: list = field(default_factory=list)
     extra: dict = field(default_factory=dict)
+    joints: np.ndarray | None = None
+    joint_names: list | None = None
+    glb_writer: object = None
 
     def report(self) -> dict:
         """The JSON-serialisable summary written as ``report.json``."""
@@ -79,6 +82,7 @@ class FitResult:
             "stages": self.stages,
             "loss_history": self.history,
             "preprocessing": self.preprocessing,
+            "joint_names": self.joint_names,
             "normalization": self.normalization,
             "param_groups": self.param_groups,
             "interrupted": self.interrupted,
@@ -97,8 +101,10 @@ class FitResult:
         return write_outputs(self, out_dir, fps=fps, preview=preview, extra=extra)
 
 
-def _load_inputs(mesh, camera, features, image_size):
-    if isinstance(mesh, (str, os.PathLike)):
+def _load_inputs(mesh, camera, features, image_size, load_mesh_file=True):
+    if not load_mesh_file:
+        V, F, mesh_name = None, None, os.fspath(mesh) if isinstance(mesh, (str, os.PathLike)) else None
+    elif isinstance(mesh, (str, os.PathLike)):
         from .io.mesh import load_mesh
 
         V, F = load_mesh(mesh)
@@ -134,8 +140,20 @@ def _load_inputs(mesh, camera, features, image_size):
         if feats.dtype.kind != "f" or not np.all(np.isfinite(feats)):
             raise InputError(None, "features must be finite floats")
     _check_layout(feats, cam, features_name)
+    if V is None:
+        return None, None, mesh_name, cam, normalise, camera_name, feats, features_name
     return (np.asarray(V, np.float64), np.asarray(F, np.int64), mesh_name, cam, normalise,
             camera_name, feats, features_name)
+
+
+def _build_model(model, mesh, V_in, F_in, camera, normalise, max_vertices, betas):
+    from .models import build
+
+    if model == "njf":
+        return build.build_njf(V_in, F_in, camera, normalise, max_vertices)
+    if model == "skin":
+        return build.build_skin(mesh, camera, normalise)
+    return build.build_body_model(mesh, model, camera, normalise, betas)
 
 
 def _check_layout(feats: np.ndarray, cam: Camera, features_name) -> None:
@@ -157,14 +175,16 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         n_basis: int | None = None, options: OptimizeOptions | None = None,
         max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
         objective: str = "reference", smooth_options: SmoothOptions | None = None,
-        match_weight: float = 1.0, isometry_weight: float = 0.0) -> FitResult:
+        match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
     camera: a camera JSON path (torch ``params.json`` or opencv convention) or a
     :class:`~md_classic.camera.Camera` (mesh coordinates, video resolution);
     features: a feature file path or an array [L, A, h, w];
-    model: animation model (``"njf"``); reference_frame: the frame the mesh's pose matches;
+    model: animation model: ``"njf"`` (any mesh), ``"skin"`` (a rigged .glb/.gltf), ``"smpl"``,
+    ``"smal"``, ``"flame"`` (the official model file as ``mesh``; shape ``betas`` fixed, default
+    zeros); reference_frame: the frame the mesh's pose matches;
     image_size: the video resolution (H, W) for ``params.json`` cameras (default 704x1280);
     weights: loss weights (default: the torch code's); n_basis: temporal basis size;
     objective: ``"reference"`` (default for now) or ``"correspondence"`` (match vertices by feature, fit a robust
@@ -181,7 +201,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
     V_in, F_in, mesh_name, cam_video, normalise, camera_name, feats, features_name = \
-        _load_inputs(mesh, camera, features, image_size)
+        _load_inputs(mesh, camera, features, image_size, load_mesh_file=(model == "njf"))
     L, A, h, w = feats.shape
     if not 0 <= reference_frame < L:
         raise InputError(features_name, f"reference frame {reference_frame} is outside the video's "
@@ -189,24 +209,12 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     if L < 2:
         raise InputError(features_name, "the feature video has a single frame; nothing to animate")
 
-    # Fitting frame: the torch code normalises OBJ meshes for params.json cameras.
-    if normalise:
-        from .io.mesh import normalize_like_reference
-
-        V_fit, scale, offset = normalize_like_reference(V_in)
-        normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
-                         "note": "fitting frame = input * scale + offset (torch OBJ normalisation)"}
-    else:
-        V_fit, scale, offset = V_in.copy(), 1.0, np.zeros(3)
-        normalization = {"scale": 1.0, "offset": [0.0, 0.0, 0.0]}
-
-    from .models.njf import NJFModel
-    from .models.prepare import prepare_mesh
-
     t = time.perf_counter()
-    prepared = prepare_mesh(V_fit, F_in, max_vertices=max_vertices)
-    V_fit, F_fit = np.asarray(prepared.vertices, np.float64), np.asarray(prepared.faces, np.int64)
-    anim = NJFModel(V_fit, F_fit)
+    built = _build_model(model, mesh, V_in, F_in, cam_video, normalise, max_vertices, betas)
+    anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
+    V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
+    normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
+                     "note": "fitting frame = input * scale + offset"}
     timings["model_setup"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -256,8 +264,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         fit_error=fit_error, loss=res.fun, terms=res.terms, fit_vertices=fit_vertices.astype(np.float32),
         camera=cam_video, model=model, reference_frame=reference_frame,
         n_evaluations=res.n_evaluations, n_casts=res.n_casts, history=res.history, stages=res.stages,
-        timings=timings, preprocessing=list(prepared.notes), normalization=normalization,
+        timings=timings, preprocessing=list(built.notes), normalization=normalization,
         interrupted=res.interrupted, message=res.message,
         param_groups=[{"name": g.name, "start": g.start, "stop": g.stop} for g in anim.groups],
-        extra=extra,
+        extra=extra, joints=None if built.joints is None else built.joints(res.params).astype(np.float32),
+        joint_names=built.joint_names, glb_writer=built.write_glb,
     )

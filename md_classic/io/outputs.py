@@ -27,7 +27,8 @@ def write_outputs(result, out_dir, fps: float = 16.0, preview: bool = True, extr
     """Write every output of a :class:`md_classic.fit.FitResult` into ``out_dir`` atomically."""
     out_dir = os.fspath(out_dir)
     with atomic_output_dir(out_dir) as tmp:
-        np.savez(os.path.join(tmp, "result.npz"),
+        joints = {} if result.joints is None else {"joints": result.joints.astype(np.float32)}
+        np.savez(os.path.join(tmp, "result.npz"), **joints,
                  vertices=result.vertices.astype(np.float32),
                  faces=result.faces.astype(np.int32),
                  params=result.params.astype(np.float32),
@@ -37,7 +38,10 @@ def write_outputs(result, out_dir, fps: float = 16.0, preview: bool = True, extr
         os.makedirs(frames)
         for l, v in enumerate(result.vertices):
             save_obj(os.path.join(frames, f"frame_{l:03d}.obj"), v, result.faces)
-        write_morph_glb(os.path.join(tmp, "animation.glb"), result.vertices, result.faces, fps=fps)
+        if result.glb_writer is not None:  # rigs: a skeletal animation on the original skin
+            result.glb_writer(os.path.join(tmp, "animation.glb"), result.params.astype(np.float64), fps)
+        else:
+            write_morph_glb(os.path.join(tmp, "animation.glb"), result.vertices, result.faces, fps=fps)
         if preview:
             from ..preview import write_preview_gif
 
