@@ -174,8 +174,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         image_size: tuple[int, int] | None = None, weights: LossWeights | dict | None = None,
         n_basis: int | None = None, options: OptimizeOptions | None = None,
         max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
-        objective: str = "reference", smooth_options: SmoothOptions | None = None,
-        match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None) -> FitResult:
+        smooth_options: SmoothOptions | None = None,
+        match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
+        objective: str | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -187,15 +188,17 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     zeros); reference_frame: the frame the mesh's pose matches;
     image_size: the video resolution (H, W) for ``params.json`` cameras (default 704x1280);
     weights: loss weights (default: the torch code's); n_basis: temporal basis size;
-    objective: ``"reference"`` (default for now) or ``"correspondence"`` (match vertices by feature, fit a robust
-    reprojection loss plus the reference regularisers); ``"reference"`` is the torch objective,
-    minimised with frozen face ids and re-casts; ``options`` configures it). Either way the
-    result reports the exact reference objective.
+    objective: ``"correspondence"`` (match vertices by feature, fit a robust reprojection loss
+    plus the reference regularisers; default for rigs) or ``"reference"`` (the torch objective,
+    minimised with frozen face ids and re-casts, ``options`` configures it; default for NJF,
+    where it measured better). Either way the result reports the exact reference objective.
     """
     t_start = time.perf_counter()
     timings = {}
     if model not in MODELS:
         raise InputError(None, f"unknown model {model!r}; available: {', '.join(MODELS)}")
+    if objective is None:  # the best measured for the model (README, "Fit quality")
+        objective = "reference" if model == "njf" else "correspondence"
     if objective not in OBJECTIVES:
         raise InputError(None, f"unknown objective {objective!r}; available: {', '.join(OBJECTIVES)}")
     if isinstance(weights, dict):

@@ -77,9 +77,14 @@ def build_skin(path, camera: Camera, normalise: bool) -> BuiltModel:
     from ..io.gltf_skin_export import write_skinned_glb
     from .gltf_skin import load_gltf_skin
 
-    if not isinstance(path, (str, os.PathLike)):
+    from .gltf_skin import SkinAsset
+
+    if isinstance(path, SkinAsset):
+        asset = path
+    elif isinstance(path, (str, os.PathLike)):
+        asset = load_gltf_skin(path)
+    else:
         raise InputError(None, "--model skin needs a .glb/.gltf file with a skin as --mesh")
-    asset = load_gltf_skin(path)
     scale, offset = asset.unit_frame()
     model = asset.to_model(scale, offset)
 

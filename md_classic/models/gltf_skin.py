@@ -696,3 +696,22 @@ def _parent_world_linear(asset: SkinAsset) -> np.ndarray:
     for j, p in enumerate(asset.parents):
         out[j] = asset.root_parent[:3, :3] if p < 0 else Rw[0, p]
     return out
+
+
+def posed_at(asset: SkinAsset, clip_index: int, time: float) -> SkinAsset:
+    """A copy of ``asset`` whose stored pose (p_init) is its clip ``clip_index`` at ``time``.
+
+    For fitting a video whose reference frame shows the character mid-clip (benchmarks use the
+    clip's first key). Only the joints' rest local transforms change; the mesh, skin and binary
+    stay the file's, so :func:`md_classic.io.gltf_skin_export.write_skinned_glb` still applies.
+    """
+    import dataclasses
+
+    model = asset.to_model()
+    params = sample_animation(asset, clip_index, np.array([float(time)]))
+    R, t = model.local_transforms(params)
+    T = np.tile(np.eye(4), (asset.n_joints, 1, 1))
+    T[:, :3, :3] = R[0] @ model.S_init
+    T[:, :3, 3] = t[0]
+    return dataclasses.replace(asset, rest_local=T, notes=list(asset.notes) + [
+        f"p_init = clip {clip_index} at t = {float(time):.4f} s"])

@@ -1,0 +1,435 @@
+"""md_classic's fit and the published torch optimiser side by side on one case.
+
+:func:`compare` runs :func:`md_classic.fit.fit` and
+:func:`md_classic.reference.torch_optimizer.fit_reference` on the same mesh, camera and
+features and scores both results with md_classic's exact objective (fresh ray casts at the
+result), so the numbers are comparable: wall time, objective evaluations / iterations, the
+value of every loss term, the per-frame fit error and, given ground-truth vertices, the mean
+per-vertex error (PVE) of both and of the static first frame. It writes a JSON report and a
+loss-versus-time PNG (drawn with Pillow).
+
+This module imports torch only when :func:`compare` runs, so the CLI can register
+``md-classic compare`` (:func:`add_compare_arguments`, :func:`run_compare`) without torch.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from md_classic.camera import Camera
+from md_classic.errors import InputError
+from md_classic.losses import LossWeights
+
+TORCH_HINT = "pip install torch==2.13.0 (or: pip install -e '.[torch]')"
+
+
+# ----------------------------------------------------------------------------- problem set-up
+
+@dataclass
+class Problem:
+    """The fitting problem exactly as :func:`md_classic.fit.fit` builds it.
+
+    model / objective: the NJF model and ReferenceObjective (fitting frame); scale, offset:
+    fitting frame = input * scale + offset; kept_vertex_index: input index of each fitted
+    vertex (None after decimation); faces: [M, 3] of the fitted mesh.
+    """
+
+    model: object
+    objective: object
+    faces: np.ndarray
+    scale: float
+    offset: np.ndarray
+    kept_vertex_index: np.ndarray | None
+    setup_seconds: float
+
+    def to_input(self, fit_vertices: np.ndarray) -> np.ndarray:
+        """Fitting-frame vertices [..., 3] -> the input mesh's coordinates."""
+        return (np.asarray(fit_vertices, np.float64) - self.offset) / self.scale
+
+
+def build_problem(mesh, camera, features, *, reference_frame: int = 0, image_size=None,
+                  weights: LossWeights | dict | None = None, max_vertices: int = 8000,
+                  backend: str = "open3d") -> Problem:
+    """Load the inputs and build the model and objective as ``md_classic.fit.fit`` does.
+
+    (A copy of fit's set-up stages, which ``fit`` does not return; the caller checks that the
+    fitted faces agree with fit's.)
+    """
+    from md_classic.camera import load_camera
+    from md_classic.models.njf import NJFModel
+    from md_classic.models.prepare import prepare_mesh
+    from md_classic.objective import ReferenceObjective, unit_features
+    from md_classic.reproject import reproject_reference
+
+    t0 = time.perf_counter()
+    if isinstance(weights, dict):
+        weights = LossWeights.from_dict(weights)
+    if isinstance(mesh, (str, os.PathLike)):
+        from md_classic.io.mesh import load_mesh
+
+        V, F = load_mesh(mesh)
+    else:
+        V, F = (np.asarray(a) for a in mesh)
+    V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+    if isinstance(camera, (str, os.PathLike)):
+        cam, normalise = load_camera(camera, image_size)
+    elif isinstance(camera, Camera):
+        cam, normalise = camera, False
+    else:
+        raise TypeError("camera must be a camera JSON path or a md_classic.camera.Camera")
+    if isinstance(features, (str, os.PathLike)):
+        from md_classic.io.features import load_features
+
+        feats = load_features(features)
+    else:
+        feats = np.asarray(features)
+    if feats.ndim != 4:
+        raise InputError(None, f"features must be [L, A, h, w], got shape {list(feats.shape)}")
+    L, A, h, w = feats.shape
+    if not 0 <= reference_frame < L:
+        raise InputError(None, f"reference frame {reference_frame} outside 0..{L - 1}")
+    if normalise:
+        from md_classic.io.mesh import normalize_like_reference
+
+        V, scale, offset = normalize_like_reference(V)
+    else:
+        scale, offset = 1.0, np.zeros(3)
+    prepared = prepare_mesh(V, F, max_vertices=max_vertices)
+    Vf, Ff = np.asarray(prepared.vertices, np.float64), np.asarray(prepared.faces, np.int64)
+    model = NJFModel(Vf, Ff)
+    ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
+    reference = reproject_reference(Vf, Ff, ref_map, cam, backend)
+    if len(reference.render_faces) == 0:
+        raise InputError(None, "the camera sees too little of the mesh: no face has all three "
+                               "vertices visible")
+    objective = ReferenceObjective(model, cam.scaled((h, w)), feats, reference, reference_frame,
+                                   weights, backend)
+    return Problem(model, objective, Ff, float(scale), np.asarray(offset, np.float64),
+                   prepared.kept_vertex_index, time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- scoring
+
+def _score(problem: Problem, params: np.ndarray, gt: np.ndarray | None) -> dict:
+    """Exact objective (all frames, fresh casts), its terms, per-frame fit error and PVE."""
+    from md_classic.demo import motion_errors
+
+    obj = problem.objective
+    p = np.asarray(params, np.float64)
+    value, terms = obj.value(p)
+    fit_error = obj.fit_error(p)
+    out = {"loss": float(value), "terms": {k: float(v) for k, v in terms.items()},
+           "fit_error": [float(x) for x in fit_error], "mean_fit_error": float(np.nanmean(fit_error))}
+    if gt is not None:
+        V = problem.to_input(problem.model.vertices(p))
+        errs = motion_errors(V, gt)
+        out["pve"] = errs["fit"]
+        out["pve_static"] = errs["static"]
+        out["pve_over_static"] = errs["ratio"]
+        out["pve_per_frame"] = [float(x) for x in np.linalg.norm(V - gt, axis=-1).mean(axis=1)]
+    return out
+
+
+def _ground_truth(problem: Problem, gt_vertices, n_frames: int) -> tuple[np.ndarray | None, str]:
+    if gt_vertices is None:
+        return None, ""
+    gt = np.asarray(gt_vertices, np.float64)
+    n_fit = problem.model.rest_vertices.shape[0]
+    if gt.ndim != 3 or gt.shape[0] != n_frames or gt.shape[2] != 3:
+        raise InputError(None, f"gt_vertices must be [L={n_frames}, N, 3], got {list(gt.shape)}")
+    kept = problem.kept_vertex_index  # None after decimation: no correspondence
+    if kept is not None and len(kept) == n_fit and (len(kept) == 0 or gt.shape[1] > int(kept.max())):
+        return gt[:, kept], ""
+    return None, (f"PVE not computed: the fitted mesh ({n_fit} vertices) has no vertex "
+                  f"correspondence with gt_vertices ({gt.shape[1]} vertices)")
+
+
+# ----------------------------------------------------------------------------- compare
+
+def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: float = 5e-4,
+            seed: int = 0, layout: str = "contiguous", dtype: str = "float32",
+            evaluate_every: int = 25, torch_time_limit: float | None = None,
+            reference_frame: int = 0, image_size=None, weights: LossWeights | dict | None = None,
+            n_basis: int | None = None, options=None, max_vertices: int = 8000,
+            backend: str = "open3d", threads: int | None = None, out_json=None, out_png=None,
+            progress: bool = False) -> dict:
+    """Run md_classic.fit and the torch reference optimiser on one case; return the report.
+
+    mesh, camera, features, reference_frame, image_size, weights, n_basis, options
+    (:class:`md_classic.optimize.OptimizeOptions`), max_vertices, backend: as
+    :func:`md_classic.fit.fit`. gt_vertices: [L, N, 3] ground truth in the input mesh's
+    coordinates (optional). iters, lr, seed, layout: the torch optimiser
+    (:func:`~md_classic.reference.torch_optimizer.fit_reference`); dtype: its torch dtype
+    ("float32" as the torch code, or "float64"); evaluate_every: iterations between exact
+    objective evaluations for the loss curve (untimed); threads: torch threads for the torch
+    run (default: torch's setting). out_json / out_png: where to write the
+    report and the loss-versus-time plot (skipped when None).
+    """
+    try:
+        import torch
+
+        from .torch_objective import TorchObjective
+        from .torch_optimizer import fit_reference
+    except ImportError as e:  # pragma: no cover - exercised only without torch
+        raise InputError(None, f"the torch reference needs torch ({e}); {TORCH_HINT}") from None
+    from md_classic.fit import fit
+
+    torch_dtype = {"float32": torch.float32, "float64": torch.float64}.get(str(dtype))
+    if torch_dtype is None:
+        raise InputError(None, f"dtype must be float32 or float64, got {dtype!r}")
+    if isinstance(weights, dict):
+        weights = LossWeights.from_dict(weights)
+    problem = build_problem(mesh, camera, features, reference_frame=reference_frame,
+                            image_size=image_size, weights=weights, max_vertices=max_vertices,
+                            backend=backend)
+    obj = problem.objective
+    L = obj.n_frames
+    gt, gt_note = _ground_truth(problem, gt_vertices, L)
+
+    # md_classic
+    md = fit(mesh, camera, features, model="njf", reference_frame=reference_frame,
+             image_size=image_size, weights=weights, n_basis=n_basis, options=options,
+             max_vertices=max_vertices, backend=backend, progress=progress)
+    if md.faces.shape != problem.faces.shape or not np.array_equal(md.faces, problem.faces):
+        raise RuntimeError("md_classic.fit prepared a different mesh than compare's set-up; "
+                           "the two fits cannot be scored with one objective")
+
+    # torch reference
+    t0 = time.perf_counter()
+    tobj = TorchObjective.from_objective(obj, dtype=torch_dtype, full_image=False)
+    torch_setup = time.perf_counter() - t0
+    res = fit_reference(tobj, iters=iters, lr=lr, seed=seed, layout=layout,
+                        evaluate=lambda p: obj.value(p)[0], evaluate_every=evaluate_every,
+                        time_limit=torch_time_limit, progress=progress, threads=threads)
+
+    p_static = np.tile(problem.model.p_init, (L, 1))
+    md_score = _score(problem, md.params, gt)
+    md_score.update({
+        "wall_time_s": float(md.timings.get("total", float("nan"))),
+        "optimisation_s": float(md.timings.get("optimisation", float("nan"))),
+        "objective_evaluations": int(md.n_evaluations),
+        "iterations": int(sum(s.get("inner_solves", 0) for s in md.stages)),
+        "iterations_unit": "frozen-face-id L-BFGS solves",
+        "ray_casts": int(md.n_casts),
+        "loss_reported_by_fit": float(md.loss),
+        "history": [{"time": float(h["time"]), "loss": float(h["loss"])} for h in md.history],
+        "stages": md.stages,
+    })
+    torch_score = _score(problem, res.params, gt)
+    torch_score.update({
+        "wall_time_s": problem.setup_seconds + torch_setup + res.seconds,
+        "optimisation_s": res.seconds,
+        "objective_evaluations": res.n_iterations,
+        "iterations": res.n_iterations,
+        "iterations_unit": "Adam steps (one window evaluation and ray cast each)",
+        "ray_casts": res.n_casts,
+        "final_window_loss": res.history[-1]["loss"] if res.history else None,
+        "history": [{"time": e["time"], "loss": e["loss"], "iteration": e["iteration"]}
+                    for e in res.evaluations],
+        "lr": lr, "seed": seed, "layout": layout, "dtype": str(dtype),
+        "threads": res.threads,
+    })
+    static = _score(problem, p_static, gt)
+    report = {
+        "case": {"n_frames": L, "n_channels": obj.n_channels, "feature_size": [obj.h, obj.w],
+                 "n_vertices": int(problem.model.rest_vertices.shape[0]),
+                 "n_faces": int(len(problem.faces)), "reference_frame": reference_frame},
+        "md_classic": md_score,
+        "torch_reference": torch_score,
+        "static": static,
+        "note": ("losses are md_classic's exact objective over all frames at each result; "
+                 "times exclude the untimed exact evaluations of the torch loss curve")
+                + (f"; {gt_note}" if gt_note else ""),
+    }
+    if out_json is not None:
+        from md_classic.io.atomic import atomic_write_bytes
+
+        atomic_write_bytes(out_json, json.dumps(report, indent=2).encode("utf-8"))
+    if out_png is not None:
+        write_loss_plot(out_png, report)
+    return report
+
+
+# ----------------------------------------------------------------------------- output
+
+_TERMS = ("render", "depth", "smooth", "fidelity", "jacobian")
+
+
+def format_table(report: dict) -> str:
+    """The report as a plain-text side-by-side table."""
+    cols = [("md_classic", report["md_classic"]), ("torch reference", report["torch_reference"]),
+            ("static", report["static"])]
+
+    def num(x, fmt):
+        return "-" if x is None or (isinstance(x, float) and x != x) else format(x, fmt)
+
+    rows = [("wall time (s)", [num(c.get("wall_time_s"), ".1f") for _, c in cols]),
+            ("optimisation (s)", [num(c.get("optimisation_s"), ".1f") for _, c in cols]),
+            ("objective evaluations", [num(c.get("objective_evaluations"), "d") for _, c in cols]),
+            ("ray casts (frames)", [num(c.get("ray_casts"), "d") for _, c in cols]),
+            ("loss (exact)", [num(c["loss"], ".5f") for _, c in cols])]
+    for t in _TERMS:
+        if t in report["static"]["terms"]:
+            rows.append((f"  {t}", [num(c["terms"].get(t), ".5f") for _, c in cols]))
+    rows.append(("mean fit error", [num(c["mean_fit_error"], ".4f") for _, c in cols]))
+    if "pve" in report["static"]:
+        rows.append(("PVE", [num(c["pve"], ".4f") for _, c in cols]))
+        rows.append(("PVE / static", [num(c["pve_over_static"], ".3f") for _, c in cols]))
+    w0 = max(len(r[0]) for r in rows)
+    lines = [" " * w0 + "".join(f"{name:>17}" for name, _ in cols)]
+    lines += [f"{label:<{w0}}" + "".join(f"{v:>17}" for v in vals) for label, vals in rows]
+    fe = [(name, c["fit_error"]) for name, c in cols[:2]]
+    lines.append("per-frame fit error:")
+    for name, f in fe:
+        lines.append(f"  {name:<16}" + " ".join(f"{x:.3f}" for x in f))
+    return "\n".join(lines)
+
+
+def _nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
+    if not hi > lo:
+        hi = lo + 1.0
+    raw = (hi - lo) / n
+    mag = 10 ** np.floor(np.log10(raw))
+    step = min((m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= 0.7 * raw), default=10 * mag)
+    start = np.ceil(lo / step) * step
+    return [float(x) for x in np.arange(start, hi + step * 1e-9, step)]
+
+
+def write_loss_plot(path, report: dict, size=(900, 540)) -> None:
+    """Exact objective versus optimisation wall time for both optimisers (PNG, Pillow)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    series = [("md_classic (L-BFGS, frozen face ids)", report["md_classic"]["history"], (31, 119, 180)),
+              ("torch reference (MLP + Adam)", report["torch_reference"]["history"], (214, 39, 40))]
+    static = report["static"]["loss"]
+    W, H = size
+    left, right, top, bottom = 80, 20, 40, 60
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    font = ImageFont.load_default()
+    xs = [h["time"] for _, hist, _ in series for h in hist] or [0.0, 1.0]
+    ys = [h["loss"] for _, hist, _ in series for h in hist] + [static]
+    x0, x1 = 0.0, max(max(xs), 1e-3) * 1.02
+    y0, y1 = min(ys), max(ys)
+    pad = 0.05 * (y1 - y0 or abs(y1) or 1.0)
+    y0, y1 = y0 - pad, y1 + pad
+
+    def X(x):
+        return left + (x - x0) / (x1 - x0) * (W - left - right)
+
+    def Y(y):
+        return H - bottom - (y - y0) / (y1 - y0) * (H - top - bottom)
+
+    for t in _nice_ticks(x0, x1):
+        d.line([(X(t), top), (X(t), H - bottom)], fill=(235, 235, 235))
+        d.text((X(t) - 10, H - bottom + 6), f"{t:g}", fill="black", font=font)
+    for t in _nice_ticks(y0, y1):
+        d.line([(left, Y(t)), (W - right, Y(t))], fill=(235, 235, 235))
+        d.text((8, Y(t) - 6), f"{t:.4g}", fill="black", font=font)
+    d.rectangle([left, top, W - right, H - bottom], outline="black")
+    # static baseline, dashed
+    ys_static = Y(static)
+    for xa in range(left, W - right, 12):
+        d.line([(xa, ys_static), (min(xa + 6, W - right), ys_static)], fill=(120, 120, 120))
+    for name, hist, colour in series:
+        pts = [(X(h["time"]), Y(h["loss"])) for h in hist]
+        if len(pts) > 1:
+            d.line(pts, fill=colour, width=2)
+        for x, y in pts[-1:] if len(pts) > 40 else pts:
+            d.ellipse([x - 2, y - 2, x + 2, y + 2], fill=colour)
+    d.text((left, 12), "exact objective (all frames) vs optimisation wall time", fill="black", font=font)
+    d.text(((W - left) // 2, H - 24), "seconds", fill="black", font=font)
+    ly = top + 8
+    d.rectangle([W - right - 258, ly - 4, W - right - 4, ly + 3 * 16 + 2], fill="white", outline=(200, 200, 200))
+    for name, _, colour in series + [("static first frame", None, (120, 120, 120))]:
+        d.line([(W - right - 250, ly + 6), (W - right - 225, ly + 6)], fill=colour, width=2)
+        d.text((W - right - 218, ly), name, fill="black", font=font)
+        ly += 16
+    path = os.fspath(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp.png"
+    img.save(tmp, format="PNG")
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- CLI
+
+def _weights_arg(text: str) -> dict:
+    out = {}
+    for item in filter(None, text.split(",")):
+        k, sep, v = item.partition("=")
+        if not sep:
+            raise InputError(None, f"--weights expects name=value pairs, got {item!r}")
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise InputError(None, f"--weights: {v!r} is not a number") from None
+    return out
+
+
+def add_compare_arguments(parser) -> None:
+    """Arguments of ``md-classic compare`` (fit's inputs + the torch optimiser's settings)."""
+    parser.add_argument("--mesh", required=True, help="mesh file (as for fit)")
+    parser.add_argument("--camera", required=True, help="camera JSON (as for fit)")
+    parser.add_argument("--features", required=True, help="feature video [L, A, h, w] (as for fit)")
+    parser.add_argument("--out", required=True,
+                        help="output directory: compare.json and compare.png are written into it")
+    parser.add_argument("--gt-vertices", default=None,
+                        help="optional .npy [L, N, 3] ground-truth vertices (input coordinates) for PVE")
+    parser.add_argument("--reference-frame", type=int, default=0, help="frame the mesh's pose matches")
+    parser.add_argument("--image-size", default=None, help="video resolution HxW for params.json cameras")
+    parser.add_argument("--weights", type=str, default=None,
+                        help="loss weights, e.g. render=5,depth=0.01,smooth=0.1,fidelity=0.01,jacobian=0.5")
+    parser.add_argument("--max-vertices", type=int, default=8000, help="decimate above this (default 8000)")
+    parser.add_argument("--backend", default="open3d", choices=["open3d", "embreex"], help="Embree front-end")
+    g = parser.add_argument_group("md_classic optimiser")
+    g.add_argument("--basis", type=int, default=None, help="temporal basis size")
+    g.add_argument("--stages", type=int, default=4, help="curriculum stages (default 4)")
+    g.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per solve")
+    g.add_argument("--max-recasts", type=int, default=6, help="re-casts per stage (default 6)")
+    g.add_argument("--time-limit", type=float, default=None, help="md_classic's optimisation time limit (s)")
+    t = parser.add_argument_group("torch reference optimiser")
+    t.add_argument("--iters", type=int, default=1001, help="Adam iterations (default 1001)")
+    t.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (default 5e-4)")
+    t.add_argument("--seed", type=int, default=0, help="MLP initialisation seed (default 0)")
+    t.add_argument("--layout", default="contiguous", choices=["contiguous", "reference"],
+                   help="MLP output slicing: contiguous, or the torch code's offsets (reference)")
+    t.add_argument("--dtype", default="float32", choices=["float32", "float64"], help="torch dtype")
+    t.add_argument("--eval-every", type=int, default=25,
+                   help="iterations between exact evaluations for the loss curve (untimed; 0: end only)")
+    t.add_argument("--torch-time-limit", type=float, default=None, help="torch optimisation time limit (s)")
+    t.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def run_compare(args) -> int:
+    """Run ``md-classic compare`` from parsed arguments; prints the table. Returns 0."""
+    from md_classic.camera import parse_image_size
+    from md_classic.optimize import OptimizeOptions
+
+    size = parse_image_size(args.image_size) if args.image_size else None
+    weights = _weights_arg(args.weights) if args.weights else None
+    gt = None
+    if args.gt_vertices:
+        try:
+            gt = np.load(args.gt_vertices, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise InputError(args.gt_vertices, f"cannot read ground-truth vertices ({e})") from None
+    opts = OptimizeOptions(n_stages=args.stages, inner_iterations=args.inner_iterations,
+                           max_recasts=args.max_recasts, time_limit=args.time_limit)
+    out = os.fspath(args.out)
+    os.makedirs(out, exist_ok=True)
+    report = compare(args.mesh, args.camera, args.features, gt_vertices=gt, iters=args.iters,
+                     lr=args.lr, seed=args.seed, layout=args.layout, dtype=args.dtype,
+                     evaluate_every=args.eval_every, torch_time_limit=args.torch_time_limit,
+                     reference_frame=args.reference_frame, image_size=size, weights=weights,
+                     n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
+                     backend=args.backend, threads=args.threads, out_json=os.path.join(out, "compare.json"),
+                     out_png=os.path.join(out, "compare.png"), progress=not args.quiet)
+    print(format_table(report))
+    print(f"md-classic compare: wrote {os.path.join(os.path.abspath(out), 'compare.json')} and compare.png")
+    return 0
