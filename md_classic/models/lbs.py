@@ -279,24 +279,29 @@ def linear_blend_skinning(vertices: np.ndarray, weights, transforms: np.ndarray)
     G = np.asarray(transforms, dtype=np.float64)
     v = np.asarray(vertices, dtype=np.float64)
     M = _blend(_weights(weights), G)
-    return (M[..., :3] @ v[..., None])[..., 0] + M[..., 3]
+    # einsum beats a batched 3x3 @ 3x1 matmul by a wide margin at this size
+    sub = "lnij,lnj->lni" if v.ndim == 3 else "lnij,nj->lni"
+    return np.einsum(sub, M[..., :3], v) + M[..., 3]
 
 
 def linear_blend_skinning_vjp(vertices: np.ndarray, weights, transforms: np.ndarray,
-                              g: np.ndarray):
+                              g: np.ndarray, vertices_grad: bool = True):
     """VJP of :func:`linear_blend_skinning` (the weights are constants).
 
-    g [L, N, 3] -> (g_vertices, shaped like ``vertices``; g_transforms [L, J, 3, 4]).
+    g [L, N, 3] -> (g_vertices, shaped like ``vertices`` (None if not ``vertices_grad``);
+    g_transforms [L, J, 3, 4]).
     """
     G = np.asarray(transforms, dtype=np.float64)
     v = np.asarray(vertices, dtype=np.float64)
     g = np.asarray(g, dtype=np.float64)
     W = _weights(weights)
     L, J = G.shape[:2]
-    M = _blend(W, G)
-    g_v = (np.swapaxes(M[..., :3], -1, -2) @ g[..., None])[..., 0]
-    if v.ndim == 2:
-        g_v = g_v.sum(axis=0)
+    g_v = None
+    if vertices_grad:
+        M = _blend(W, G)
+        g_v = np.einsum("lnji,lnj->lni", M[..., :3], g)
+        if v.ndim == 2:
+            g_v = g_v.sum(axis=0)
     # dLoss/dM_n = g_n [v_n; 1]^T, then the transpose of the blend: W^T over vertices.
     vh = np.broadcast_to(v, g.shape)
     g_M = np.concatenate([g[..., :, None] * vh[..., None, :], g[..., :, None]], axis=-1)
@@ -535,7 +540,8 @@ class LBSModel(AnimationModel):
         f = self._forward(params)
         g = np.asarray(g_vertices, dtype=np.float64)
         g_tr = TRANSLATION_SCALE * g.sum(axis=1)
-        g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g)
+        g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g,
+                                             vertices_grad=self.posedirs is not None)
         g_Rw, g_tw = skinning_transforms_vjp(f["Rw"], f["tw"], self.inverse_bind, g_G)
         g_lin, _ = forward_kinematics_vjp(f["lin"], f["t_loc"], self.parents, g_Rw, g_tw,
                                           self.root_parent)
