@@ -57,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-preview", action="store_true", help="skip preview.gif")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
 
+    from .reference.compare import add_compare_arguments
+
+    add_compare_arguments(sub.add_parser(
+        "compare", help="md_classic vs the torch reference optimiser on one case (needs torch)"))
+
     d = sub.add_parser("demo", help="run the built-in synthetic example (no input files)")
     d.add_argument("--out", default="md_classic_demo", help="output directory (default ./md_classic_demo)")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -105,6 +110,10 @@ def main(argv=None) -> int:
     try:
         if args.command == "fit":
             return _run_fit(args)
+        if args.command == "compare":
+            from .reference.compare import run_compare
+
+            return run_compare(args)
         if args.command == "demo":
             from .demo import run_demo
 

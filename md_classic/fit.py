@@ -21,6 +21,7 @@ from .losses import LossWeights
 from .correspond import UnitFrames, match_vertices
 from .objective import CorrespondenceObjective, ReferenceObjective, unit_features
 from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
+from .quality import frame_quality
 from .reproject import reproject_reference
 
 from .models.build import MODELS
@@ -236,18 +237,19 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     K = default_n_basis(L) if n_basis is None else int(n_basis)
     B = cosine_basis(L, K, reference_frame)
     extra = {}
+    t = time.perf_counter()
+    # Matches serve the correspondence fit and, for every fit, the quality signal.
+    matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
+                             reference_frame)
+    timings["matching"] = time.perf_counter() - t
     if objective == "correspondence":
-        t = time.perf_counter()
-        matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
-                                 reference_frame)
-        timings["matching"] = time.perf_counter() - t
         t = time.perf_counter()
         corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         timings["optimisation"] = time.perf_counter() - t
         extra = {"objective": "correspondence", "correspondence_loss": res.fun,
-                 "correspondence_terms": res.terms, "match_stats": matches.stats()}
+                 "correspondence_terms": res.terms}
         res.fun, res.terms = ref_obj.value(res.params)
         res.n_casts = ref_obj.n_casts
     else:
@@ -255,10 +257,12 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         res = minimize_frozen(ref_obj, B, options, progress=progress)
         timings["optimisation"] = time.perf_counter() - t
         extra = {"objective": "reference"}
+    extra["match_stats"] = matches.stats()
 
     t = time.perf_counter()
     fit_vertices = anim.vertices(res.params)
     fit_error = ref_obj.fit_error(res.params)
+    extra["quality"] = frame_quality(matches, fit_vertices, cam_feat, fit_error, reference_frame)
     vertices = ((fit_vertices - offset) / scale).astype(np.float32)
     timings["finalise"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start

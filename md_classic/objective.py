@@ -68,10 +68,10 @@ class CastSet(dict):
         return cache[key]
 
 
-def unit_features(frame: np.ndarray) -> np.ndarray:
-    """[A, h, w] feature frame -> [h*w, A] float32 unit-length pixel vectors (zeros stay zero)."""
+def unit_features(frame: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """[A, h, w] feature frame -> [h*w, A] unit-length pixel vectors (zeros stay zero)."""
     A = frame.shape[0]
-    x = np.asarray(frame, dtype=np.float32).reshape(A, -1).T
+    x = np.asarray(frame, dtype=dtype).reshape(A, -1).T
     n = np.linalg.norm(x, axis=1, keepdims=True)
     return x / np.maximum(n, EPS)
 
@@ -132,13 +132,14 @@ class ReferenceObjective:
         self.render_faces = reference.render_faces
         self.origin, self.dirs = pixel_rays(camera)
         self.gram = face_gram(reference.vertex_features, self.faces[self.render_faces])
-        bg = reference.background.reshape(-1, self.n_channels)
+        bg = reference.background.reshape(-1, self.n_channels).astype(np.float64)
         bg_unit = bg / np.maximum(np.linalg.norm(bg, axis=1, keepdims=True), EPS)
         # 1 - cos(background, target) per frame and pixel, one pass over the features.
         self.background_distance = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
         for l in range(self.n_frames):
-            t = unit_features(features[l])
-            self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t, dtype=np.float64)
+            # float64: these constants sum over every pixel; float32 rounding shows at 1e-6
+            t = unit_features(features[l], np.float64)
+            self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t)
         self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
         self.n_casts = 0
@@ -153,7 +154,7 @@ class ReferenceObjective:
         faces = self.render_faces[local]
         tri = self.faces[faces]
         frame_feats = np.asarray(self.features[frame]).reshape(self.n_channels, -1)
-        t = frame_feats[:, pixels].T.astype(np.float32)
+        t = frame_feats[:, pixels].T.astype(np.float64)
         t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), EPS)
         s = pixel_target_dots(self.reference.vertex_features, tri, t)
         bd = self.background_distance[frame]

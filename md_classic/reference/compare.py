@@ -155,8 +155,8 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
             evaluate_every: int = 25, torch_time_limit: float | None = None,
             reference_frame: int = 0, image_size=None, weights: LossWeights | dict | None = None,
             n_basis: int | None = None, options=None, max_vertices: int = 8000,
-            backend: str = "open3d", threads: int | None = None, out_json=None, out_png=None,
-            progress: bool = False) -> dict:
+            backend: str = "open3d", threads: int | None = None, fit_kwargs: dict | None = None,
+            out_json=None, out_png=None, progress: bool = False) -> dict:
     """Run md_classic.fit and the torch reference optimiser on one case; return the report.
 
     mesh, camera, features, reference_frame, image_size, weights, n_basis, options
@@ -166,8 +166,9 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
     (:func:`~md_classic.reference.torch_optimizer.fit_reference`); dtype: its torch dtype
     ("float32" as the torch code, or "float64"); evaluate_every: iterations between exact
     objective evaluations for the loss curve (untimed); threads: torch threads for the torch
-    run (default: torch's setting). out_json / out_png: where to write the
-    report and the loss-versus-time plot (skipped when None).
+    run (default: torch's setting). fit_kwargs: further keyword arguments for
+    ``md_classic.fit.fit`` (e.g. ``{"objective": "correspondence"}``). out_json / out_png:
+    where to write the report and the loss-versus-time plot (skipped when None).
     """
     try:
         import torch
@@ -193,7 +194,7 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
     # md_classic
     md = fit(mesh, camera, features, model="njf", reference_frame=reference_frame,
              image_size=image_size, weights=weights, n_basis=n_basis, options=options,
-             max_vertices=max_vertices, backend=backend, progress=progress)
+             max_vertices=max_vertices, backend=backend, progress=progress, **(fit_kwargs or {}))
     if md.faces.shape != problem.faces.shape or not np.array_equal(md.faces, problem.faces):
         raise RuntimeError("md_classic.fit prepared a different mesh than compare's set-up; "
                            "the two fits cannot be scored with one objective")
@@ -218,6 +219,7 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
         "loss_reported_by_fit": float(md.loss),
         "history": [{"time": float(h["time"]), "loss": float(h["loss"])} for h in md.history],
         "stages": md.stages,
+        "fit_kwargs": dict(fit_kwargs or {}),
     })
     torch_score = _score(problem, res.params, gt)
     torch_score.update({
@@ -248,13 +250,21 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
     if out_json is not None:
         from md_classic.io.atomic import atomic_write_bytes
 
-        atomic_write_bytes(out_json, json.dumps(report, indent=2).encode("utf-8"))
+        atomic_write_bytes(out_json, json.dumps(report, indent=2, default=_json_default).encode("utf-8"))
     if out_png is not None:
         write_loss_plot(out_png, report)
     return report
 
 
 # ----------------------------------------------------------------------------- output
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
 
 _TERMS = ("render", "depth", "smooth", "fidelity", "jacobian")
 
@@ -344,7 +354,8 @@ def write_loss_plot(path, report: dict, size=(900, 540)) -> None:
     d.text((left, 12), "exact objective (all frames) vs optimisation wall time", fill="black", font=font)
     d.text(((W - left) // 2, H - 24), "seconds", fill="black", font=font)
     ly = top + 8
-    d.rectangle([W - right - 258, ly - 4, W - right - 4, ly + 3 * 16 + 2], fill="white", outline=(200, 200, 200))
+    d.rectangle([W - right - 258, ly - 4, W - right - 4, ly + 3 * 16 + 2], fill="white",
+                outline=(200, 200, 200))
     for name, _, colour in series + [("static first frame", None, (120, 120, 120))]:
         d.line([(W - right - 250, ly + 6), (W - right - 225, ly + 6)], fill=colour, width=2)
         d.text((W - right - 218, ly), name, fill="black", font=font)
@@ -387,6 +398,8 @@ def add_compare_arguments(parser) -> None:
     parser.add_argument("--max-vertices", type=int, default=8000, help="decimate above this (default 8000)")
     parser.add_argument("--backend", default="open3d", choices=["open3d", "embreex"], help="Embree front-end")
     g = parser.add_argument_group("md_classic optimiser")
+    g.add_argument("--md-objective", default=None,
+                   help="md_classic.fit's objective= (e.g. reference, correspondence; default: fit's)")
     g.add_argument("--basis", type=int, default=None, help="temporal basis size")
     g.add_argument("--stages", type=int, default=4, help="curriculum stages (default 4)")
     g.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per solve")
@@ -428,7 +441,9 @@ def run_compare(args) -> int:
                      evaluate_every=args.eval_every, torch_time_limit=args.torch_time_limit,
                      reference_frame=args.reference_frame, image_size=size, weights=weights,
                      n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
-                     backend=args.backend, threads=args.threads, out_json=os.path.join(out, "compare.json"),
+                     backend=args.backend, threads=args.threads,
+                     fit_kwargs={"objective": args.md_objective} if args.md_objective else None,
+                     out_json=os.path.join(out, "compare.json"),
                      out_png=os.path.join(out, "compare.png"), progress=not args.quiet)
     print(format_table(report))
     print(f"md-classic compare: wrote {os.path.join(os.path.abspath(out), 'compare.json')} and compare.png")

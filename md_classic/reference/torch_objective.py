@@ -82,7 +82,8 @@ class NJFTorchPose:
     mesh's mean (md_classic's gauge) -> ``R (u - c) + c + 0.1 t``. Only the sparse gradient
     operator ``model.G`` is taken from md_classic (as a constant); the face areas, the Laplacian
     ``G^T A G``, its Cholesky factor and the solve are torch. The solve runs in ``solve_dtype``
-    (float64 by default, whatever the output dtype, as the float32 solve loses ~1e-4); up to
+    (float64 by default, whatever the output dtype: a float32 solve is off by ~1e-5 on the
+    unit-size demo mesh at the rest pose, float64 by ~1e-8 after rounding to float32); up to
     ``dense_inverse_max`` vertices it multiplies by the explicit inverse of the factor instead.
     """
 
@@ -286,7 +287,8 @@ class TorchObjective:
     rendering and losses (float64 for validation, float32 to run like the torch code);
     full_image: compare the whole composited image per pixel, as the torch code (default), or
     only the foreground plus precomputed background distances (same value, faster; see
-    :meth:`render_distance_sum`).
+    :meth:`render_distance_sum`). Holds the unit targets of all frames, [L, h*w, A] in
+    ``dtype`` (577 MB for 16 frames of 640 x 88 x 160 in float32).
     """
 
     def __init__(self, model: AnimationModel, camera: Camera, features: np.ndarray,
@@ -318,7 +320,8 @@ class TorchObjective:
         self.background = tt(reference.background).reshape(self.h * self.w, self.n_channels)
         self.targets = torch.empty((self.n_frames, self.h * self.w, self.n_channels), dtype=dtype)
         for l in range(self.n_frames):
-            x = torch.from_numpy(np.array(features[l], dtype=np.float32)).to(dtype)  # copy: may be a read-only memmap
+            # np.array copies: the features may be a read-only memory map
+            x = torch.from_numpy(np.array(features[l], dtype=np.float32)).to(dtype)
             x = x.reshape(self.n_channels, -1).T
             self.targets[l] = x / torch.linalg.vector_norm(x, dim=1, keepdim=True).clamp_min(EPS)
         # 1 - cos(background, target) per frame and pixel (used when full_image is False)
@@ -345,7 +348,7 @@ class TorchObjective:
 
     # ------------------------------------------------------------------ face ids
 
-    def cast(self, vertices, frames=None) -> list[Hits]:
+    def cast(self, vertices) -> list[Hits]:
         """Fresh ray casts (md_classic's ray caster) of posed vertices [Lw, N, 3] (no gradient)."""
         V = vertices.detach().to(torch.float64).cpu().numpy() if isinstance(vertices, torch.Tensor) \
             else np.asarray(vertices, np.float64)

@@ -221,7 +221,7 @@ def _fit(objective, iters, lr, seed, layout, param_scale, evaluate, evaluate_eve
                             "frames": [lo, hi - 1]})
             if progress and (it % log_every == 0 or it == iters - 1):
                 stream.write(f"torch reference: iter {it:5d} frames {lo}-{hi - 1} loss "
-                             f"{float(total):.5f} {history[-1]['time']:.1f}s\n")
+                             f"{history[-1]['loss']:.5f} {history[-1]['time']:.1f}s\n")
                 stream.flush()
             if evaluate is not None and evaluate_every and n_done % evaluate_every == 0:
                 run_evaluate(n_done)

@@ -1,0 +1,214 @@
+"""Pose-fitting benchmark: how much of a known motion each fitter recovers from perfect features.
+
+Ground-truth motions (CesiumMan's walk clip, procedural rigs, procedural NJF bends) are rendered
+as "perfect" feature videos (per-vertex feature field, 8x supersampled and average-pooled,
+plus noise) and fitted from frame 0. Rows: the static first frame, md_classic's default fit,
+md_classic on the exact reference objective, the correspondence fit, and (``--torch``) the
+published optimiser re-implemented in torch. Columns: MPJPE (rigs) or PVE (NJF) as a fraction
+of the static baseline's, PA-MPJPE, PVE, Accel error, wall time.
+
+    python benchmarks/pose_fitting.py [--cases a,b] [--noise 0.02,0.1] [--torch] [--quick]
+
+Prints a table and writes benchmarks/results/pose_fitting.json. One run, one machine (shared
+and noisy): compare rows within a run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from md_classic.camera import Camera, camera_from_pytorch3d  # noqa: E402
+from md_classic.metrics import accel_error, mpjpe, pa_mpjpe, pve  # noqa: E402
+from md_classic.synthetic import background_field, feature_field, render_feature_video  # noqa: E402
+
+DATA = Path(os.environ.get("MD_CLASSIC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def _camera_at(center, dist, size, elev=10.0, azim=30.0):
+    c0 = camera_from_pytorch3d(dist, elev, azim, image_size=size)
+    return Camera(c0.K, c0.R, c0.t - c0.R @ np.asarray(center), c0.image_size)
+
+
+def _video(V, faces, rest, cam, fs, channels, noise, seed=0):
+    bg = background_field(fs, channels, seed=seed + 1)
+    return render_feature_video(V, faces, feature_field(rest, channels, seed=seed), cam, fs,
+                                supersample=8, noise=noise, background=bg, seed=seed)
+
+
+def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16):
+    from md_classic.models.gltf_skin import load_gltf_skin, posed_at, sample_animation
+
+    path = DATA / "cesium_man" / "CesiumMan.glb"
+    if not path.exists():
+        return None
+    asset = load_gltf_skin(path)
+    clip = asset.animations[0]
+    times = np.linspace(clip.start, clip.end, L)
+    model = asset.to_model()
+    params = sample_animation(asset, 0, times)
+    V = model.to_asset_units(model.vertices(params))
+    J = model.joints(params)
+    cam = _camera_at((V[0].min(0) + V[0].max(0)) / 2, 2.6, (fs[0] * 8, fs[1] * 8))
+    return {"mesh": posed_at(asset, 0, times[0]), "model": "skin", "camera": cam,
+            "features": _video(V, model.faces, V[0], cam, fs, channels, noise),
+            "gt_vertices": V, "gt_joints": J, "faces": model.faces}
+
+
+def case_rig(kind, motion):
+    def build(noise, fs=(88, 160), channels=64, L=16):
+        try:
+            from md_classic.synthetic_rigs import make_rig_case
+        except ImportError:
+            return None
+        c = make_rig_case(kind, motion, n_frames=L, feature_size=fs, n_channels=channels, noise=noise)
+        asset = getattr(c, "asset", None)
+        if asset is None:
+            import tempfile
+
+            from md_classic.models.gltf_skin import load_gltf_skin
+            from md_classic.synthetic_rigs import write_rig_glb
+
+            d = tempfile.mkdtemp()
+            write_rig_glb(os.path.join(d, "rig.glb"), c.rig)
+            asset = load_gltf_skin(os.path.join(d, "rig.glb"))
+        return {"mesh": asset, "model": "skin", "camera": c.camera, "features": c.features,
+                "gt_vertices": c.gt_vertices, "gt_joints": c.gt_joints, "faces": c.model.faces}
+    return build
+
+
+def case_creature_bend(noise, fs=(88, 160), channels=64, L=16):
+    from md_classic.synthetic import make_case
+
+    c = make_case(n_frames=L, feature_size=fs, n_channels=channels, noise=noise)
+    return {"mesh": (c.vertices, c.faces), "model": "njf", "camera": c.camera, "features": c.features,
+            "gt_vertices": c.gt_frames, "gt_joints": None, "faces": c.faces}
+
+
+def case_bunny_bend(noise, fs=(88, 160), channels=64, L=16):
+    from md_classic.camera import load_camera
+    from md_classic.io.mesh import load_mesh, normalize_like_reference
+
+    obj = DATA / "bunny" / "data.obj"
+    if not obj.exists():
+        return None
+    V, F = load_mesh(obj)
+    Vn, scale, offset = normalize_like_reference(V)
+    cam, _ = load_camera(DATA / "bunny" / "params.json", image_size=(fs[0] * 8, fs[1] * 8))
+    # bend the upper body sideways and towards the camera, more with height
+    y = Vn[:, 1] - Vn[:, 1].min()
+    frames = []
+    for a in 0.35 * np.sin(np.linspace(0, np.pi, L)):
+        t = a * y / y.max()
+        x = Vn[:, 0] * np.cos(t) - y * np.sin(t)
+        yy = Vn[:, 0] * np.sin(t) + y * np.cos(t) + Vn[:, 1].min()
+        frames.append(np.stack([x, yy, Vn[:, 2] + 0.1 * a * y], 1))
+    frames = np.stack(frames)
+    feats = _video(frames, F, Vn, cam, fs, channels, noise)
+    gt = (frames - offset) / scale  # back to the OBJ's units
+    import tempfile
+
+    d = tempfile.mkdtemp()
+    cam_path = os.path.join(d, "params.json")
+    with open(DATA / "bunny" / "params.json") as fh:
+        params = json.load(fh)
+    with open(cam_path, "w") as fh:
+        json.dump(params, fh)
+    return {"mesh": str(obj), "model": "njf", "camera": cam_path, "image_size": (fs[0] * 8, fs[1] * 8),
+            "features": feats, "gt_vertices": gt, "gt_joints": None, "faces": F}
+
+
+CASES = {
+    "cesium_walk": case_cesium_walk,
+    "humanoid_walk": case_rig("humanoid", "walk"),
+    "humanoid_jump": case_rig("humanoid", "jump"),
+    "humanoid_wave": case_rig("humanoid", "wave"),
+    "quadruped_walk": case_rig("quadruped", "walk"),
+    "creature_bend": case_creature_bend,
+    "bunny_bend": case_bunny_bend,
+}
+
+
+def evaluate(case, vertices, joints):
+    gv, gj = case["gt_vertices"], case["gt_joints"]
+    out = {"PVE": float(pve(vertices, gv).mean())}
+    if gj is not None and joints is not None:
+        out.update(MPJPE=float(mpjpe(joints, gj).mean()), PA_MPJPE=float(pa_mpjpe(joints, gj).mean()),
+                   Accel=float(accel_error(joints, gj).mean()))
+    else:
+        out.update(PA_PVE=float(pa_mpjpe(vertices, gv).mean()), Accel=float(accel_error(vertices, gv).mean()))
+    return out
+
+
+def run_md(case, objective):
+    from md_classic.fit import fit
+
+    t = time.perf_counter()
+    r = fit(case["mesh"], case["camera"], case["features"], model=case["model"], objective=objective,
+            image_size=case.get("image_size"), progress=False)
+    dt = time.perf_counter() - t
+    if r.vertices.shape != case["gt_vertices"].shape:
+        return None
+    m = evaluate(case, r.vertices.astype(np.float64), None if r.joints is None else r.joints.astype(np.float64))
+    m.update(seconds=dt, evaluations=r.n_evaluations, reference_loss=r.loss)
+    return m
+
+
+def run_torch(case, iters):
+    try:
+        from md_classic.reference.compare import run_published
+    except ImportError:
+        return None
+    return run_published(case, iters=iters, evaluate=evaluate)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--noise", default="0.02,0.1")
+    ap.add_argument("--torch", action="store_true", help="also run the published optimiser (torch)")
+    ap.add_argument("--torch-iters", type=int, default=1001)
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pose_fitting.json"))
+    args = ap.parse_args(argv)
+    results = []
+    for name in args.cases.split(","):
+        for noise in (float(x) for x in args.noise.split(",")):
+            case = CASES[name](noise)
+            if case is None:
+                print(f"{name}: skipped (data or module not available)", flush=True)
+                continue
+            L = len(case["gt_vertices"])
+            static_v = np.repeat(case["gt_vertices"][:1], L, 0)
+            static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
+            rows = {"static": dict(evaluate(case, static_v, static_j), seconds=0.0)}
+            rows["md_default"] = run_md(case, None)
+            rows["md_reference"] = run_md(case, "reference")
+            rows["md_correspondence"] = run_md(case, "correspondence")
+            if args.torch:
+                rows["torch_published"] = run_torch(case, args.torch_iters)
+            key = "MPJPE" if case["gt_joints"] is not None else "PVE"
+            base = rows["static"][key]
+            for rname, m in rows.items():
+                if m is None:
+                    continue
+                m["ratio"] = m[key] / base if base > 0 else float("nan")
+                results.append({"case": name, "noise": noise, "row": rname, "metric": key, **m})
+                print(f"{name:>15} noise {noise:<5} {rname:>18}: {key}/static {m['ratio']:.3f}  "
+                      f"{key} {m[key]:.4f}  PA {m.get('PA_MPJPE', m.get('PA_PVE', float('nan'))):.4f}  "
+                      f"Accel {m['Accel']:.4f}  {m['seconds']:6.1f} s", flush=True)
+    os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(results, fh, indent=2)
+    print(f"wrote {args.out}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

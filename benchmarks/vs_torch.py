@@ -1,0 +1,65 @@
+"""md_classic's fit vs the published torch optimiser on the built-in demo case.
+
+The demo case (md_classic.synthetic.make_case(n_frames=16, feature_size=(88, 160),
+n_channels=64, noise=0.02): the procedural creature, 1538 vertices, a known sway) is fitted
+by both; both results are scored with md_classic's exact objective. Prints the table and
+writes benchmarks/results/vs_torch.json and vs_torch.png (exact objective vs wall time).
+
+    python benchmarks/vs_torch.py [--iters 1001] [--threads 1]
+
+Torch runs with one intra-op thread by default: on a shared 2-core machine two OpenMP
+threads contend with other processes and run several times slower (one run, one machine;
+the JSON records the load average before and after).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from md_classic.reference.compare import _json_default, compare, format_table  # noqa: E402
+from md_classic.synthetic import make_case  # noqa: E402
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iters", type=int, default=1001, help="torch Adam iterations (default 1001)")
+    ap.add_argument("--lr", type=float, default=5e-4)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--eval-every", type=int, default=25)
+    ap.add_argument("--layout", default="contiguous", choices=["contiguous", "reference"])
+    ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = ap.parse_args(argv)
+
+    t = time.perf_counter()
+    case = make_case(n_frames=16, feature_size=(88, 160), n_channels=64, noise=0.02)
+    t_case = time.perf_counter() - t
+    load_before = os.getloadavg()
+    report = compare((case.vertices, case.faces), case.camera, case.features,
+                     gt_vertices=case.gt_frames, iters=args.iters, lr=args.lr, seed=args.seed,
+                     layout=args.layout, threads=args.threads, evaluate_every=args.eval_every,
+                     progress=False)
+    report["benchmark"] = {"case": "make_case(n_frames=16, feature_size=(88, 160), n_channels=64, "
+                                   "noise=0.02)", "case_seconds": t_case,
+                           "load_average_before": list(load_before),
+                           "load_average_after": list(os.getloadavg()),
+                           "cpu_count": os.cpu_count()}
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "vs_torch.json"), "w", encoding="utf-8") as fh:
+        json.dump(report, fh, indent=2, default=_json_default)
+    from md_classic.reference.compare import write_loss_plot
+
+    write_loss_plot(os.path.join(args.out, "vs_torch.png"), report)
+    print(format_table(report))
+    print(f"(torch: {args.iters} iterations, lr {args.lr}, {args.threads} thread(s); load average "
+          f"{load_before[0]:.1f} -> {os.getloadavg()[0]:.1f})")
+    return report
+
+
+if __name__ == "__main__":
+    main()
