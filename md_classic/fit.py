@@ -19,13 +19,13 @@ from .camera import Camera, load_camera
 from .errors import InputError
 from .losses import LossWeights
 from .correspond import UnitFrames, match_vertices
-from .objective import CorrespondenceObjective, ReferenceObjective, unit_features
+from .objective import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
 from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
 from .quality import frame_quality
 from .reproject import reproject_reference
 
 from .models.build import MODELS
-OBJECTIVES = ("correspondence", "reference")
+OBJECTIVES = ("correspondence", "correspondence+render", "reference")
 
 
 @dataclass
@@ -242,14 +242,22 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
                              reference_frame)
     timings["matching"] = time.perf_counter() - t
-    if objective == "correspondence":
+    if objective.startswith("correspondence"):
         t = time.perf_counter()
         corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         timings["optimisation"] = time.perf_counter() - t
-        extra = {"objective": "correspondence", "correspondence_loss": res.fun,
+        extra = {"objective": objective, "correspondence_loss": res.fun,
                  "correspondence_terms": res.terms}
+        if objective == "correspondence+render" and not res.interrupted:
+            t = time.perf_counter()
+            refine = RefinementObjective(ref_obj, corr)
+            r2 = minimize_frozen(refine, B, options or OptimizeOptions(n_stages=1), progress=progress,
+                                 start=res.coeffs)
+            timings["refinement"] = time.perf_counter() - t
+            extra["refinement_terms"] = r2.terms
+            res = r2
         res.fun, res.terms = ref_obj.value(res.params)
         res.n_casts = ref_obj.n_casts
     else:

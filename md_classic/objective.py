@@ -263,6 +263,20 @@ class CorrespondenceObjective:
         self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
 
+    def regularizer_grad(self, params: np.ndarray, frames=None):
+        """(value, gradient [L, P], terms) of the regulariser part alone."""
+        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
+        P = params[frames]
+        V = self.model.vertices(P)
+        reg, gV, gP = regularizers(self.model, P, V, self.camera, self.reference_delta, self.weights, True)
+        if self._normals is not None:
+            jgrp = self.model.group(self.model.jacobian_group)
+            reg["isometry"] = losses.isometry_loss(P, jgrp, self._normals, self.isometry_weight)
+            gP = gP + losses.isometry_loss_vjp(P, jgrp, self._normals, self.isometry_weight)
+        G = np.zeros_like(params, dtype=np.float64)
+        G[frames] = self.model.vertices_vjp(P, gV) + gP
+        return float(sum(reg.values())), G, reg
+
     def value_and_grad(self, params: np.ndarray, frames=None, grad: bool = True):
         """Objective over ``frames`` (default all) at params [L, P] -> (value, grad [L, P], terms)."""
         from .camera import project, project_vjp
@@ -295,3 +309,53 @@ class CorrespondenceObjective:
         G = np.zeros_like(params, dtype=np.float64)
         G[frames] = gP
         return value, G, terms
+
+
+class RefinementObjective:
+    """Render refinement: the reference objective plus the correspondence term (lagged face ids).
+
+    Presents the :class:`ReferenceObjective` interface to the frozen-face-id driver; the match
+    term keeps the refinement anchored to the semantic correspondences (REFERENCE.md measured
+    that refining without it drifts).
+    """
+
+    def __init__(self, reference: ReferenceObjective, correspondence: CorrespondenceObjective,
+                 match_weight: float = 1.0):
+        self.reference = reference
+        self.correspondence = correspondence
+        self.match_weight = float(match_weight)
+        self.model = reference.model
+        self.n_frames = reference.n_frames
+        self.reference_frame = reference.reference_frame
+
+    @property
+    def n_evaluations(self):
+        return self.reference.n_evaluations
+
+    @property
+    def n_casts(self):
+        return self.reference.n_casts
+
+    def cast(self, params, frames=None):
+        return self.reference.cast(params, frames)
+
+    def value_and_grad(self, params, casts=None, frames=None, grad: bool = True):
+        v, g, terms = self.reference.value_and_grad(params, casts, frames, grad)
+        cw = self.correspondence.match_weight
+        self.correspondence.match_weight = self.match_weight * cw
+        try:
+            # only the match term: the regularisers are already in the reference objective
+            c, gc, cterms = self.correspondence.value_and_grad(params, frames, grad)
+        finally:
+            self.correspondence.match_weight = cw
+        m = cterms["matches"]
+        terms = dict(terms, matches=m)
+        if grad:
+            # gradient of the match term alone = total minus the regularisers' share
+            _, greg, _ = self.correspondence.regularizer_grad(params, frames)
+            g = g + gc - greg
+        return v + m, g, terms
+
+    def value(self, params, frames=None):
+        v, _, terms = self.value_and_grad(params, None, frames, grad=False)
+        return v, terms

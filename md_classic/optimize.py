@@ -70,8 +70,9 @@ def curriculum_windows(n_frames: int, reference_frame: int, n_stages: int) -> li
 
 
 def minimize_frozen(objective: ReferenceObjective, basis: np.ndarray,
-                    options: OptimizeOptions | None = None, progress: bool = True) -> OptimizeResult:
-    """Minimise the reference objective over basis coefficients [K, P] starting from zero."""
+                    options: OptimizeOptions | None = None, progress: bool = True,
+                    start: np.ndarray | None = None) -> OptimizeResult:
+    """Minimise the reference objective over basis coefficients [K, P] from ``start`` (zero)."""
     opt = options or OptimizeOptions()
     model = objective.model
     p_init = model.p_init.astype(np.float64)
@@ -84,7 +85,7 @@ def minimize_frozen(objective: ReferenceObjective, basis: np.ndarray,
     def params_of(c):
         return expand(basis, c, p_init)
 
-    coeffs = np.zeros((K, P))
+    coeffs = np.zeros((K, P)) if start is None else np.array(start, dtype=np.float64)
     best_val, best_terms = objective.value(params_of(coeffs))
     best = coeffs.copy()
     history = [{"time": 0.0, "evaluations": objective.n_evaluations, "loss": best_val, "stage": 0}]

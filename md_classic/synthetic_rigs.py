@@ -34,7 +34,6 @@ from ._open3d import o3d
 from .camera import Camera, project
 from .io.lbs_glb import write_lbs_glb
 from .models.lbs import TRANSLATION_SCALE, LBSModel, forward_kinematics, unit_frame
-from .rotation import axis_angle_to_matrix
 from .synthetic import VIDEO_TO_FEATURE, background_field, feature_field, render_feature_video
 
 _DEG = np.pi / 180.0
@@ -423,7 +422,7 @@ def _quadruped() -> RigSpec:
 
 
 def make_humanoid() -> RigSpec:
-    """A 1.73 m humanoid in an A-pose, feet on y = 0, facing +Z, left hand on +X.
+    """A 1.72 m humanoid in an A-pose, feet on y = 0, facing +Z, left hand on +X.
 
     19 joints: pelvis (root), spine, chest, neck, head, and per side shoulder, upper_arm,
     forearm, hand, thigh, shin, foot (``l_`` / ``r_`` prefixes). One closed mesh of ~3500

@@ -22,7 +22,9 @@ By default (``pose_correctives=True``) they are baked per frame: morph target ``
 at key ``l`` (glTF applies morph targets before skinning, as SMPL does), so the keys reproduce
 :meth:`LBSModel.vertices` exactly and in-between times blend neighbouring correctives linearly.
 ``load_gltf_skin`` / ``sample_animation`` ignore morph animation, so a model re-read from such a
-file has no pose blend shapes. With ``pose_correctives=False`` the file omits them entirely.
+file has no pose blend shapes. With ``pose_correctives=False`` (or without ``params``) the file
+omits them entirely; its rest pose then differs from the model's wherever the correctives are
+non-zero at p_init (never for SMPL-style rigs, whose rest rotations are identities).
 """
 from __future__ import annotations
 
@@ -171,7 +173,8 @@ def write_lbs_glb(path: str | os.PathLike, model: LBSModel, faces: np.ndarray | 
                                                  _FLOAT, type_)})
                 channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": path_}})
         if pose_correctives and model.posedirs is not None:
-            # The model's own forward pass gives the corrected bind-space vertices per frame.
+            # The model's own forward pass gives the corrected bind-space vertices per frame
+            # (its pose-feature function is whatever the model was built with).
             disp = model._forward(p)["v"] - V  # [L, N, 3]
             primitive["targets"] = [{"POSITION": b.add(disp[l].astype(np.float32), _FLOAT, "VEC3",
                                                        _ARRAY_BUFFER, min_max=True)}
