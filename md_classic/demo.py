@@ -26,6 +26,33 @@ def motion_errors(vertices: np.ndarray, gt_frames: np.ndarray) -> dict:
             "fit_over_diagonal": fit / diag, "static_over_diagonal": static / diag}
 
 
+def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream):
+    """A procedural rigged humanoid walking: fit its skeleton, compare joints with the truth."""
+    import tempfile
+
+    from .fit import fit
+    from .metrics import mpjpe
+    from .models.gltf_skin import load_gltf_skin
+    from .synthetic_rigs import make_rig_case, save_rig_case, write_rig_glb
+
+    case = make_rig_case("humanoid", "walk", n_frames=n_frames, feature_size=tuple(feature_size),
+                         n_channels=n_channels, noise=noise)
+    with tempfile.TemporaryDirectory() as d:
+        write_rig_glb(os.path.join(d, "character.glb"), case.rig)
+        asset = load_gltf_skin(os.path.join(d, "character.glb"))
+    print(f"demo: procedural rigged humanoid ({len(case.rig.vertices)} vertices, "
+          f"{case.rig.n_joints} joints) walking", file=stream)
+    result = fit(asset, case.camera, case.features, model="skin", progress=progress)
+    L = n_frames
+    gj = case.gt_joints
+    fit_e = float(mpjpe(result.joints.astype(np.float64), gj).mean())
+    static = float(mpjpe(np.repeat(gj[:1], L, 0), gj).mean())
+    errs = {"mpjpe_fit_m": fit_e, "mpjpe_static_m": static, "ratio": fit_e / static}
+    print(f"demo: rig fit in {result.timings['total']:.1f} s; MPJPE fit {100 * fit_e:.1f} cm  static "
+          f"first frame {100 * static:.1f} cm  (fit/static = {fit_e / static:.2f})", file=stream)
+    return result, errs, lambda path: save_rig_case(case, path)
+
+
 def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames: int = 16,
              n_channels: int = 64, noise: float = 0.02, progress: bool = True, fps: float = 16.0,
              stream=sys.stdout) -> dict:
@@ -47,15 +74,19 @@ def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames:
     print(f"demo: mean per-vertex error  fit {errs['fit']:.4f}  static first frame {errs['static']:.4f}  "
           f"(fit/static = {errs['ratio']:.2f}; mesh height 1.0)", file=stream)
 
+    rig_result, rig_errs, rig_inputs = run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream)
+
     def extra(tmp):
         import json
 
         save_case(case, os.path.join(tmp, "inputs"))
+        rig_result.save(os.path.join(tmp, "rig"), fps=fps)
+        rig_inputs(os.path.join(tmp, "rig", "inputs"))
         with open(os.path.join(tmp, "demo_errors.json"), "w") as fh:
-            json.dump(errs, fh, indent=2)
+            json.dump({"creature_njf": errs, "humanoid_walk_rig": rig_errs}, fh, indent=2)
 
     result.save(out_dir, fps=fps, extra=extra)
     print(f"demo: wrote {os.path.abspath(out_dir)}/ (result.npz, frames/, animation.glb, "
-          f"preview.gif, report.json, inputs/)", file=stream)
+          f"preview.gif, report.json, inputs/; the rigged character in rig/)", file=stream)
     errs["seconds"] = time.perf_counter() - t0
     return errs

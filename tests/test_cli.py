@@ -213,3 +213,21 @@ def test_reference_frame_option(inputs, tmp_path):
     assert not (out / "preview.gif").exists()
     assert run(["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"],
                 "--out", tmp_path / "o2", "--reference-frame", "99"] + FAST) == 2
+
+
+def test_demo_small(tmp_path):
+    """The demo's pipeline (creature + rigged humanoid) at a tiny size."""
+    import io
+
+    from md_classic.demo import run_demo
+
+    out = tmp_path / "demo"
+    buf = io.StringIO()
+    errs = run_demo(str(out), feature_size=(22, 40), n_frames=6, n_channels=8, progress=False, stream=buf)
+    assert errs["ratio"] < 1.0
+    for f in ["result.npz", "animation.glb", "preview.gif", "report.json", "inputs/mesh.obj",
+              "rig/result.npz", "rig/animation.glb", "rig/inputs/character.glb", "demo_errors.json"]:
+        assert (out / f).exists(), f
+    assert "fit/static" in buf.getvalue()
+    rig = json.loads((out / "demo_errors.json").read_text())["humanoid_walk_rig"]
+    assert rig["ratio"] < 1.0
