@@ -188,9 +188,10 @@ def main(argv=None):
             static_v = np.repeat(case["gt_vertices"][:1], L, 0)
             static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
             rows = {"static": dict(evaluate(case, static_v, static_j), seconds=0.0)}
-            rows["md_default"] = run_md(case, None)
             rows["md_reference"] = run_md(case, "reference")
             rows["md_correspondence"] = run_md(case, "correspondence")
+            # the default objective is one of the two (reference for NJF, correspondence for rigs)
+            rows["md_default"] = rows["md_reference" if case["model"] == "njf" else "md_correspondence"]
             if args.torch:
                 rows["torch_published"] = run_torch(case, args.torch_iters)
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"
@@ -199,6 +200,7 @@ def main(argv=None):
                 if m is None:
                     continue
                 m["ratio"] = m[key] / base if base > 0 else float("nan")
+                m = dict(m)
                 results.append({"case": name, "noise": noise, "row": rname, "metric": key, **m})
                 print(f"{name:>15} noise {noise:<5} {rname:>18}: {key}/static {m['ratio']:.3f}  "
                       f"{key} {m[key]:.4f}  PA {m.get('PA_MPJPE', m.get('PA_PVE', float('nan'))):.4f}  "
