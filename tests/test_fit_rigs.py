@@ -62,3 +62,32 @@ def test_cesium_walk_recovers_motion_and_exports(cesium_case, tmp_path):
     pv = m.to_asset_units(m.vertices(sample_animation(back, 0, keys)))
     diag = np.linalg.norm(V[0].max(0) - V[0].min(0))
     assert np.abs(pv - r.vertices).max() < 1e-4 * diag
+
+
+def _scaled_asset(asset, k):
+    """The same asset in other units (x k): vertices, joint offsets, bind matrices, ancestors."""
+    import dataclasses
+
+    def scale_t(T):
+        T = np.array(T, dtype=np.float64, copy=True)
+        T[..., :3, 3] *= k
+        return T
+
+    return dataclasses.replace(asset, bind_vertices=asset.bind_vertices * k, rest_local=scale_t(asset.rest_local),
+                               inverse_bind=scale_t(asset.inverse_bind), root_parent=scale_t(asset.root_parent))
+
+
+@needs_cesium
+def test_cesium_in_centimetres_gives_the_same_fit(cesium_case):
+    """Fitting happens in a normalised frame: an asset in cm gives the metre result x 100."""
+    asset, cam, feats, V, J = cesium_case
+    from md_classic.optimize import SmoothOptions
+
+    opts = SmoothOptions(schedule=(("huber", 40), ("geman_mcclure", 40)))
+    r_m = fit(asset, cam, feats, model="skin", progress=False, smooth_options=opts)
+    cam_cm = Camera(cam.K, cam.R, 100.0 * cam.t, cam.image_size)
+    r_cm = fit(_scaled_asset(asset, 100.0), cam_cm, feats, model="skin", progress=False, smooth_options=opts)
+    diag = np.linalg.norm(V[0].max(0) - V[0].min(0))
+    assert np.abs(r_cm.joints / 100.0 - r_m.joints).max() < 1e-3 * diag
+    assert np.abs(r_cm.vertices / 100.0 - r_m.vertices).max() < 1e-3 * diag
+    assert abs(r_cm.loss - r_m.loss) < 1e-4 * abs(r_m.loss)
