@@ -97,10 +97,13 @@ def build_skin(path, camera: Camera, normalise: bool) -> BuiltModel:
                       model.joints, list(model.joint_names))
 
 
-def lbs_from_body_model(data, betas=None, scale=None, offset=None):
-    """An LBSModel of an SMPL/SMAL/FLAME model with fixed shape ``betas`` (zero pose = p_init)."""
+def lbs_from_body_model(data, betas=None, scale=None, offset=None, expressions: bool = True):
+    """An LBSModel of an SMPL/SMAL/FLAME model with fixed shape ``betas`` (zero pose = p_init).
+
+    FLAME files with an expression basis get an ``expression`` parameter group (x5, as the paper).
+    """
     from ..io.body_models import shaped_rest
-    from .lbs import LBSModel, unit_frame
+    from .lbs import ExpressionLBSModel, LBSModel, unit_frame
 
     v, J = shaped_rest(data, betas)
     parents = np.asarray(data.parents, np.int64)
@@ -115,8 +118,11 @@ def lbs_from_body_model(data, betas=None, scale=None, offset=None):
     wk = np.take_along_axis(W, order, axis=1)
     if scale is None:
         scale, offset = unit_frame(v)
-    return LBSModel(v, data.faces, parents, T0, B, order, wk, posedirs=data.posedirs, scale=scale,
-                    offset=offset, joint_names=getattr(data, "joint_names", None))
+    kw = dict(posedirs=data.posedirs, scale=scale, offset=offset, joint_names=getattr(data, "joint_names", None))
+    exprdirs = getattr(data, "exprdirs", None)
+    if expressions and exprdirs is not None and np.asarray(exprdirs).shape[-1] > 0:
+        return ExpressionLBSModel(v, data.faces, parents, T0, B, order, wk, exprdirs=exprdirs, **kw)
+    return LBSModel(v, data.faces, parents, T0, B, order, wk, **kw)
 
 
 def build_body_model(path, kind: str, camera: Camera, normalise: bool, betas=None) -> BuiltModel:
@@ -128,8 +134,6 @@ def build_body_model(path, kind: str, camera: Camera, normalise: bool, betas=Non
     data = load_body_model(path, kind)
     model = lbs_from_body_model(data, betas)
     notes = []
-    if kind == "flame" and getattr(data, "exprdirs", None) is not None:
-        notes.append("FLAME expression coefficients are not fitted yet (kept at zero)")
     write_glb = None
     try:
         from ..io.lbs_glb import write_lbs_glb

@@ -535,13 +535,22 @@ class LBSModel(AnimationModel):
         x = linear_blend_skinning(f["v"], self.weights, f["G"])
         return self.scale * x + self.offset + TRANSLATION_SCALE * f["tr"][:, None, :]
 
+    @property
+    def _vertex_grad_needed(self) -> bool:
+        # the bind-space vertices depend on the parameters only through blend shapes
+        return self.posedirs is not None
+
     def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
         """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
+        return self._vertices_vjp(params, g_vertices)[0]
+
+    def _vertices_vjp(self, params, g_vertices):
+        """(dLoss/d(pose and translation params) [L, 3J + 3], dLoss/d bind-space vertices)."""
         f = self._forward(params)
         g = np.asarray(g_vertices, dtype=np.float64)
         g_tr = TRANSLATION_SCALE * g.sum(axis=1)
         g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g,
-                                             vertices_grad=self.posedirs is not None)
+                                             vertices_grad=self._vertex_grad_needed)
         g_Rw, g_tw = skinning_transforms_vjp(f["Rw"], f["tw"], self.inverse_bind, g_G)
         g_lin, _ = forward_kinematics_vjp(f["lin"], f["t_loc"], self.parents, g_Rw, g_tw,
                                           self.root_parent)
@@ -549,7 +558,7 @@ class LBSModel(AnimationModel):
         if self.posedirs is not None:
             g_Rloc = g_Rloc + self._features_vjp(f["R_loc"], pose_blend_vjp(self.posedirs, g_v))
         g_E = np.swapaxes(self.R_init, -1, -2) @ g_Rloc
-        return self.pack(axis_angle_to_matrix_vjp(f["o"], g_E), g_tr)
+        return self.pack(axis_angle_to_matrix_vjp(f["o"], g_E), g_tr), g_v
 
     # -- outputs in asset units -----------------------------------------------------------
 
@@ -578,3 +587,48 @@ class LBSModel(AnimationModel):
         t = np.array(f["t_loc"])
         t[:, self.root] += self._asset_translation(f["tr"]) @ self._root_lin_inv.T
         return f["R_loc"], t
+
+
+class ExpressionLBSModel(LBSModel):
+    """LBS with linear expression blend shapes (FLAME): bind vertices += s * exprdirs . psi.
+
+    exprdirs [N, 3, E]; expression_scale s (the paper scales FLAME's coefficients by 5).
+    Adds the parameter group ``expression`` (E per frame, p_init = 0) after the LBS groups.
+    Joint positions stay those of the shaped template (the expression's effect on FLAME's
+    regressed joints is not modelled).
+    """
+
+    def __init__(self, *args, exprdirs, expression_scale: float = 5.0, **kwargs):
+        self.exprdirs = np.asarray(exprdirs, dtype=np.float64)
+        self.expression_scale = float(expression_scale)
+        self._n_expr = 0
+        super().__init__(*args, **kwargs)
+        P0, E = len(self.p_init), self.exprdirs.shape[2]
+        if self.exprdirs.shape[:2] != self.bind_vertices.shape:
+            raise InputError(None, f"exprdirs must be [N, 3, E] with N = {len(self.bind_vertices)}")
+        self.groups = self.groups + [ParamGroup("expression", P0, P0 + E)]
+        self._n_expr = E
+        self.p_init = np.zeros(P0 + E)
+        self.rest_vertices = self.vertices(self.p_init[None])[0]
+
+    @property
+    def _vertex_grad_needed(self) -> bool:
+        return True
+
+    def pack(self, offsets, translation):
+        base = super().pack(offsets, translation)
+        return base if not self._n_expr else np.concatenate([base, np.zeros((len(base), self._n_expr))], 1)
+
+    def _forward(self, params):
+        f = super()._forward(params)
+        if self._n_expr:
+            psi = np.asarray(params, np.float64)[:, self.group("expression").slice]
+            f["v"] = f["v"] + self.expression_scale * np.einsum("nck,lk->lnc", self.exprdirs, psi)
+        return f
+
+    def vertices_vjp(self, params, g_vertices):
+        g_p, g_v = self._vertices_vjp(params, g_vertices)
+        if g_v.ndim == 2:
+            g_v = np.broadcast_to(g_v, (len(params),) + g_v.shape)
+        g_p[:, self.group("expression").slice] = self.expression_scale * np.einsum("nck,lnc->lk", self.exprdirs, g_v)
+        return g_p
