@@ -4,7 +4,8 @@ Ground-truth motions (CesiumMan's walk clip, procedural rigs, procedural NJF ben
 as "perfect" feature videos (per-vertex feature field, 8x supersampled and average-pooled,
 plus noise) and fitted from frame 0. Rows: the static first frame, md_classic's default fit,
 md_classic on the exact reference objective, the correspondence fit, and (``--torch``) the
-published optimiser re-implemented in torch. Columns: MPJPE (rigs) or PVE (NJF) as a fraction
+published optimiser re-implemented in torch, and the paper's RGB baseline (a rendered colour
+video fitted with an MSE render loss by the same reference-objective driver). Columns: MPJPE (rigs) or PVE (NJF) as a fraction
 of the static baseline's, PA-MPJPE, PVE, Accel error, wall time.
 
     python benchmarks/pose_fitting.py [--cases a,b] [--noise 0.02,0.1] [--torch] [--quick]
@@ -41,6 +42,25 @@ def _video(V, faces, rest, cam, fs, channels, noise, seed=0):
     bg = background_field(fs, channels, seed=seed + 1)
     return render_feature_video(V, faces, feature_field(rest, channels, seed=seed), cam, fs,
                                 supersample=8, noise=noise, background=bg, seed=seed)
+
+
+def rgb_video(case, fs=(88, 160), noise=0.02, seed=0):
+    """The paper's RGB baseline input: a smooth colour field in [0, 1], rendered, not normalised."""
+    V = case["gt_vertices"]
+    colours = 0.5 + 0.5 * feature_field(V[0], 3, seed=seed + 11)
+    bg = 0.5 + 0.5 * background_field(fs, 3, seed=seed + 12)
+    cam = case["camera"]
+    if isinstance(cam, (str, os.PathLike)):
+        from md_classic.camera import load_camera
+
+        cam, normalise = load_camera(cam, case.get("image_size"))
+        if normalise:  # params.json: the video is of the normalised mesh
+            from md_classic.io.mesh import normalize_like_reference
+
+            _, s, o = normalize_like_reference(V[0])
+            V = V * s + o
+    return render_feature_video(V, case["faces"], colours, cam, fs, supersample=8, noise=noise,
+                                background=bg, seed=seed, normalize=False)
 
 
 def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16):
@@ -147,12 +167,13 @@ def evaluate(case, vertices, joints):
     return out
 
 
-def run_md(case, objective):
+def run_md(case, objective, rgb=None):
     from md_classic.fit import fit
 
     t = time.perf_counter()
-    r = fit(case["mesh"], case["camera"], case["features"], model=case["model"], objective=objective,
-            image_size=case.get("image_size"), progress=False)
+    kw = {} if rgb is None else {"render_loss": "mse"}
+    r = fit(case["mesh"], case["camera"], case["features"] if rgb is None else rgb, model=case["model"],
+            objective=objective, image_size=case.get("image_size"), progress=False, **kw)
     dt = time.perf_counter() - t
     if r.vertices.shape != case["gt_vertices"].shape:
         return None
@@ -174,6 +195,7 @@ def main(argv=None):
     ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--noise", default="0.02,0.1")
     ap.add_argument("--torch", action="store_true", help="also run the published optimiser (torch)")
+    ap.add_argument("--no-rgb", action="store_true", help="skip the RGB (MSE) baseline row")
     ap.add_argument("--torch-iters", type=int, default=1001)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pose_fitting.json"))
     args = ap.parse_args(argv)
@@ -192,6 +214,8 @@ def main(argv=None):
             rows["md_correspondence"] = run_md(case, "correspondence")
             # the default objective is one of the two (reference for NJF, correspondence for rigs)
             rows["md_default"] = rows["md_reference" if case["model"] == "njf" else "md_correspondence"]
+            if not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video, same driver
+                rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
             if args.torch:
                 rows["torch_published"] = run_torch(case, args.torch_iters)
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"

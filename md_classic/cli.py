@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "smpl/smal/flame (official model file as --mesh)")
     f.add_argument("--objective", default=None, choices=["reference", "correspondence"],
                    help="what to minimise (default: the best measured for the model, see README)")
+    f.add_argument("--render-loss", default="cosine", choices=["cosine", "mse"],
+                   help="render loss of the reference objective: cosine (features, default) or mse "
+                        "(the paper's RGB baseline: --features is then a rendered colour video)")
     f.add_argument("--betas", default=None,
                    help="shape coefficients for smpl/smal/flame: comma-separated numbers or a .npy file")
     f.add_argument("--camera", required=True,
@@ -92,6 +95,7 @@ def _run_fit(args) -> int:
                 raise InputError(None, f"--betas must be numbers or a .npy file, got {args.betas!r}") from None
     kw = {} if args.objective is None else {"objective": args.objective}
     result = fit(args.mesh, args.camera, args.features, model=args.model, betas=betas, **kw,
+                 render_loss=args.render_loss,
                  reference_frame=args.reference_frame, image_size=size, weights=args.weights,
                  n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
                  backend=args.backend, progress=not args.quiet)

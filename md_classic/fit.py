@@ -177,7 +177,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
         smooth_options: SmoothOptions | None = None,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
-        objective: str | None = None) -> FitResult:
+        objective: str | None = None, render_loss: str = "cosine") -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -193,6 +193,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     plus the reference regularisers; default for rigs) or ``"reference"`` (the torch objective,
     minimised with frozen face ids and re-casts, ``options`` configures it; default for NJF,
     where it measured better). Either way the result reports the exact reference objective.
+    render_loss: ``"cosine"`` (features) or ``"mse"`` (the paper's RGB baseline: a rendered
+    colour video, raw colours, mean squared error).
     """
     t_start = time.perf_counter()
     timings = {}
@@ -222,7 +224,10 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     timings["model_setup"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
+    if render_loss == "mse":  # RGB baseline: raw colours, no per-pixel normalisation
+        ref_map = np.asarray(feats[reference_frame], np.float32).reshape(A, -1).T.reshape(h, w, A)
+    else:
+        ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
     reference = reproject_reference(V_fit, F_fit, ref_map, cam_video, backend)
     if not reference.visible_vertices.any():
         raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
@@ -231,7 +236,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         raise InputError(camera_name, "the camera sees too little of the mesh: no face has all "
                                       "three vertices visible")
     cam_feat = cam_video.scaled((h, w))
-    ref_obj = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend)
+    ref_obj = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend,
+                                 render_loss=render_loss)
     timings["reprojection"] = time.perf_counter() - t
 
     K = default_n_basis(L) if n_basis is None else int(n_basis)

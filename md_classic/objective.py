@@ -42,6 +42,7 @@ class FrameCast:
     s: np.ndarray
     gram: np.ndarray
     background_sum: float
+    target_sq: np.ndarray | None = None  # [F] |t_p|^2, for the "mse" (RGB) render loss
 
 
 class CastSet(dict):
@@ -119,7 +120,8 @@ class ReferenceObjective:
 
     def __init__(self, model: AnimationModel, camera: Camera, features: np.ndarray,
                  reference: ReferenceFeatures, reference_frame: int = 0,
-                 weights: LossWeights | None = None, backend: str = "open3d"):
+                 weights: LossWeights | None = None, backend: str = "open3d",
+                 render_loss: str = "cosine"):
         self.model = model
         self.camera = camera
         self.features = features
@@ -127,6 +129,10 @@ class ReferenceObjective:
         self.reference_frame = int(reference_frame)
         self.weights = weights or LossWeights()
         self.backend = backend
+        if render_loss not in ("cosine", "mse"):
+            raise ValueError(f"render_loss must be 'cosine' or 'mse', got {render_loss!r}")
+        # "mse": the paper's RGB baseline, mean squared error of raw (unnormalised) colours
+        self.render_loss = render_loss
         self.n_frames, self.n_channels, self.h, self.w = features.shape
         self.faces = np.asarray(model.faces, dtype=np.int64)
         self.render_faces = reference.render_faces
@@ -134,12 +140,21 @@ class ReferenceObjective:
         self.gram = face_gram(reference.vertex_features, self.faces[self.render_faces])
         bg = reference.background.reshape(-1, self.n_channels).astype(np.float64)
         bg_unit = bg / np.maximum(np.linalg.norm(bg, axis=1, keepdims=True), EPS)
-        # 1 - cos(background, target) per frame and pixel, one pass over the features.
+        # Per-pixel background distance (1 - cos, or the squared error for "mse") per frame,
+        # one pass over the features.
         self.background_distance = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
+        self.target_sq = None
+        if render_loss == "mse":
+            self.target_sq = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
         for l in range(self.n_frames):
             # float64: these constants sum over every pixel; float32 rounding shows at 1e-6
-            t = unit_features(features[l], np.float64)
-            self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t)
+            if render_loss == "cosine":
+                t = unit_features(features[l], np.float64)
+                self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t)
+            else:
+                t = np.asarray(features[l], np.float64).reshape(self.n_channels, -1).T
+                self.target_sq[l] = np.einsum("pa,pa->p", t, t)
+                self.background_distance[l] = np.sum((bg - t) ** 2, axis=1) / self.n_channels
         self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
         self.n_casts = 0
@@ -155,11 +170,15 @@ class ReferenceObjective:
         tri = self.faces[faces]
         frame_feats = np.asarray(self.features[frame]).reshape(self.n_channels, -1)
         t = frame_feats[:, pixels].T.astype(np.float64)
-        t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), EPS)
+        if self.render_loss == "cosine":
+            t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), EPS)
         s = pixel_target_dots(self.reference.vertex_features, tri, t)
         bd = self.background_distance[frame]
         self.n_casts += 1
-        return FrameCast(pixels, faces, tri, s, self.gram[local], float(bd.sum() - bd[pixels].sum()))
+        c = FrameCast(pixels, faces, tri, s, self.gram[local], float(bd.sum() - bd[pixels].sum()))
+        if self.render_loss == "mse":
+            c.target_sq = self.target_sq[frame][pixels]
+        return c
 
     def cast(self, params: np.ndarray, frames=None) -> CastSet:
         """Face ids for each frame in ``frames`` (default all) at per-frame params [L, P]."""
@@ -194,10 +213,18 @@ class ReferenceObjective:
         if len(tri):
             tv = Vflat[tri]
             lam = ray_barycentrics(self.origin, dirs, tv)
-            cos = foreground_cosine(lam, s, gram)
-            render_sum += float(np.sum(1.0 - cos))
-            if grad:
+            if self.render_loss == "cosine":
+                cos = foreground_cosine(lam, s, gram)
+                render_sum += float(np.sum(1.0 - cos))
+            else:  # |I - t|^2 / A = (b^T G b - 2 b . s + |t|^2) / A
+                tsq = np.concatenate([casts[int(l)].target_sq for l in frames])
+                Gb = np.einsum("fij,fj->fi", gram, lam)
+                render_sum += float(np.sum(np.sum(lam * Gb, 1) - 2 * np.sum(lam * s, 1) + tsq)) / self.n_channels
+            if grad and self.render_loss == "mse":
+                g_lam = norm * (2 * Gb - 2 * s) / self.n_channels
+            elif grad:
                 g_lam = foreground_cosine_vjp(lam, s, gram, np.full(len(cos), -norm))
+            if grad:
                 g_tri = ray_barycentrics_vjp(self.origin, dirs, tv, g_lam)
                 flat = tri.ravel()
                 for k in range(3):
@@ -222,14 +249,19 @@ class ReferenceObjective:
         return v, terms
 
     def fit_error(self, params: np.ndarray) -> np.ndarray:
-        """[L] mean ``1 - cos`` over each frame's rendered foreground at params [L, P]."""
+        """[L] mean ``1 - cos`` (``"mse"``: squared error / A) over each frame's rendered
+        foreground at params [L, P]."""
         V = self.model.vertices(params)
         out = np.zeros(self.n_frames)
         for l in range(self.n_frames):
             c = self.cast_frame(V[l], l)
             if len(c.pixels):
                 lam = ray_barycentrics(self.origin, self.dirs[c.pixels], V[l][c.tri])
-                out[l] = float(np.mean(1.0 - foreground_cosine(lam, c.s, c.gram)))
+                if self.render_loss == "cosine":
+                    out[l] = float(np.mean(1.0 - foreground_cosine(lam, c.s, c.gram)))
+                else:
+                    q = np.einsum("fi,fij,fj->f", lam, c.gram, lam) - 2 * np.sum(lam * c.s, 1) + c.target_sq
+                    out[l] = float(np.mean(q)) / self.n_channels
             else:
                 out[l] = np.nan
         return out

@@ -239,7 +239,7 @@ def cast_rays(scene, origin: np.ndarray, directions: np.ndarray) -> tuple[np.nda
 def render_feature_video(frames: np.ndarray, faces: np.ndarray, vertex_features: np.ndarray,
                          camera: Camera, feature_size: tuple[int, int], supersample: int = 8,
                          noise: float = 0.0, background: np.ndarray | None = None,
-                         seed: int = 0) -> np.ndarray:
+                         seed: int = 0, normalize: bool = True) -> np.ndarray:
     """Render per-vertex features of each posed frame into a feature video [L, A, h, w] float32.
 
     frames: [L, N, 3] posed vertices; faces: [M, 3]; vertex_features: [N, A];
@@ -299,8 +299,9 @@ def render_feature_video(frames: np.ndarray, faces: np.ndarray, vertex_features:
             pooled[r0 * w:r1 * w] = block
         if noise > 0:
             pooled += noise * rng.standard_normal(pooled.shape, dtype=np.float32)
-        norm = np.linalg.norm(pooled, axis=1, keepdims=True)
-        pooled /= np.where(norm > 1e-12, norm, 1.0)
+        if normalize:  # features: unit length per pixel; RGB videos (normalize=False) stay raw
+            norm = np.linalg.norm(pooled, axis=1, keepdims=True)
+            pooled /= np.where(norm > 1e-12, norm, 1.0)
         video[l] = pooled.reshape(h, w, n_channels).transpose(2, 0, 1)
     return video
 

@@ -133,3 +133,34 @@ def test_objective_window_gradient_is_zero_outside_window():
     assert check_vjp(f, vjp, [p]) < TOL
     g = obj.value_and_grad(p, casts, win)[1]
     assert np.all(g[[0, 3]] == 0) and np.any(g[1] != 0)
+
+
+def test_objective_mse_render_loss_gradient_and_simple_path():
+    """The RGB baseline's MSE render loss: VJP, and equality with render-then-compare."""
+    from md_classic.raycast import cast_face_buffer
+    from md_classic.render import render_features
+
+    V, F = icosphere(2)
+    cam_video = front_camera((48, 64))
+    cam = cam_video.scaled((12, 16))
+    L, A = 3, 3
+    feats = rng.uniform(0, 1, (L, A, 12, 16))
+    ref = feats[0].reshape(A, -1).T.reshape(12, 16, A)
+    R = reproject_reference(V, F, ref, cam_video)
+    model = OffsetModel(V, F)
+    # L1 regularisers are checked on their own above; their kinks at 0 make an FD check of the
+    # sum flaky, so this test isolates the render term
+    obj = ReferenceObjective(model, cam, feats, R, render_loss="mse",
+                             weights=losses.LossWeights(depth=0.0, smooth=0.0, fidelity=0.0))
+    p = np.tile(model.p_init, (L, 1)) + 0.01 * rng.standard_normal((L, model.n_params))
+    casts = obj.cast(p)
+    f = lambda x: np.array(obj.value_and_grad(x, casts, grad=False)[0])
+    assert check_vjp(f, lambda x, g: obj.value_and_grad(x, casts)[1] * g, [p]) < TOL
+    Vs = model.vertices(p)
+    total = 0.0
+    for l in range(L):
+        sub = F[R.render_faces]
+        buf = cast_face_buffer(Vs[l], sub, cam)
+        img = render_features(R.vertex_features, sub, buf.face_id, buf.bary.astype(np.float64), R.background)
+        total += np.sum((img - feats[l].reshape(A, -1).T.reshape(12, 16, A)) ** 2) / A
+    assert abs(5.0 * total / (L * 12 * 16) - obj.value(p)[1]["render"]) < 1e-5 * obj.value(p)[1]["render"]
