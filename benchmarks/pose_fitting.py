@@ -157,13 +157,16 @@ CASES = {
 
 
 def evaluate(case, vertices, joints):
+    """Per-frame metrics -> {name: mean, name_std: std over frames} (frame 0 is the pinned one)."""
     gv, gj = case["gt_vertices"], case["gt_joints"]
-    out = {"PVE": float(pve(vertices, gv).mean())}
+    per = {"PVE": pve(vertices, gv)[1:]}
     if gj is not None and joints is not None:
-        out.update(MPJPE=float(mpjpe(joints, gj).mean()), PA_MPJPE=float(pa_mpjpe(joints, gj).mean()),
-                   Accel=float(accel_error(joints, gj).mean()))
+        per.update(MPJPE=mpjpe(joints, gj)[1:], PA_MPJPE=pa_mpjpe(joints, gj)[1:], Accel=accel_error(joints, gj))
     else:
-        out.update(PA_PVE=float(pa_mpjpe(vertices, gv).mean()), Accel=float(accel_error(vertices, gv).mean()))
+        per.update(PA_PVE=pa_mpjpe(vertices, gv)[1:], Accel=accel_error(vertices, gv))
+    out = {}
+    for k, v in per.items():
+        out[k], out[k + "_std"] = float(np.mean(v)), float(np.std(v))
     return out
 
 
@@ -226,9 +229,10 @@ def main(argv=None):
                 m["ratio"] = m[key] / base if base > 0 else float("nan")
                 m = dict(m)
                 results.append({"case": name, "noise": noise, "row": rname, "metric": key, **m})
+                pa = "PA_MPJPE" if "PA_MPJPE" in m else "PA_PVE"
                 print(f"{name:>15} noise {noise:<5} {rname:>18}: {key}/static {m['ratio']:.3f}  "
-                      f"{key} {m[key]:.4f}  PA {m.get('PA_MPJPE', m.get('PA_PVE', float('nan'))):.4f}  "
-                      f"Accel {m['Accel']:.4f}  {m['seconds']:6.1f} s", flush=True)
+                      f"{key} {m[key]:.4f}+-{m[key + '_std']:.4f}  PA {m[pa]:.4f}+-{m[pa + '_std']:.4f}  "
+                      f"Accel {m['Accel']:.4f}+-{m['Accel_std']:.4f}  {m['seconds']:6.1f} s", flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
