@@ -258,12 +258,7 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
 
 # ----------------------------------------------------------------------------- output
 
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+from ..io.outputs import _json_default  # noqa: E402  (one JSON encoder for every report)
 
 
 _TERMS = ("render", "depth", "smooth", "fidelity", "jacobian")
