@@ -189,10 +189,11 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     zeros); reference_frame: the frame the mesh's pose matches;
     image_size: the video resolution (H, W) for ``params.json`` cameras (default 704x1280);
     weights: loss weights (default: the torch code's); n_basis: temporal basis size;
-    objective: ``"correspondence"`` (match vertices by feature, fit a robust reprojection loss
-    plus the reference regularisers; default for rigs) or ``"reference"`` (the torch objective,
-    minimised with frozen face ids and re-casts, ``options`` configures it; default for NJF,
-    where it measured better). Either way the result reports the exact reference objective.
+    objective: ``"correspondence"`` (default: match vertices by feature, fit a robust
+    reprojection loss plus the reference regularisers), ``"correspondence+render"`` (then refine
+    on the reference objective with the match term kept) or ``"reference"`` (the torch objective,
+    minimised with frozen face ids and re-casts; ``options`` configures it). Either way the
+    result reports the exact reference objective.
     render_loss: ``"cosine"`` (features) or ``"mse"`` (the paper's RGB baseline: a rendered
     colour video, raw colours, mean squared error).
     """
@@ -200,8 +201,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     timings = {}
     if model not in MODELS:
         raise InputError(None, f"unknown model {model!r}; available: {', '.join(MODELS)}")
-    if objective is None:  # the best measured for the model (README, "Fit quality")
-        objective = "reference" if model == "njf" else "correspondence"
+    if objective is None:  # the best measured on benchmarks/pose_fitting.py (README)
+        objective = "correspondence"
     if objective not in OBJECTIVES:
         raise InputError(None, f"unknown objective {objective!r}; available: {', '.join(OBJECTIVES)}")
     if isinstance(weights, dict):

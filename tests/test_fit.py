@@ -29,8 +29,18 @@ def test_reference_frame_render_matches_features(case):
     assert err[-1] > err[0]  # the static mesh does not explain the moved frames
 
 
+def test_default_correspondence_fit_recovers_motion(case):
+    r = fit((case.vertices, case.faces), case.camera, case.features, progress=False)
+    assert r.extra["objective"] == "correspondence"
+    e = motion_errors(r.vertices.astype(np.float64), case.gt_frames)
+    assert e["ratio"] < 0.5, e
+    assert np.abs(r.vertices[0] - case.vertices).max() < 1e-5
+    assert set(r.terms) == {"render", "depth", "smooth", "fidelity", "jacobian"}  # exact reference terms
+    assert "matches" in r.extra["correspondence_terms"]
+
+
 def test_fit_recovers_motion(case):
-    r = fit((case.vertices, case.faces), case.camera, case.features, progress=False,
+    r = fit((case.vertices, case.faces), case.camera, case.features, progress=False, objective="reference",
             options=OptimizeOptions(n_stages=2, max_recasts=4))
     e = motion_errors(r.vertices.astype(np.float64), case.gt_frames)
     assert e["ratio"] < 0.5, e
@@ -66,7 +76,31 @@ def test_interrupt_keeps_best(case, monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(opt, "minimize", flaky)
-    r = fit((case.vertices, case.faces), case.camera, case.features, progress=False,
+    r = fit((case.vertices, case.faces), case.camera, case.features, progress=False, objective="reference",
             options=OptimizeOptions(n_stages=2, max_recasts=4))
     assert r.interrupted and "interrupted" in r.message
     assert r.loss < r.history[0]["loss"]  # the two finished solves were kept
+
+
+def test_interrupt_keeps_best_in_correspondence_fit(case, monkeypatch):
+    """Ctrl-C inside the smooth L-BFGS returns the best point evaluated so far."""
+    import md_classic.optimize as opt
+
+    real = opt.minimize
+
+    def interrupted(fun, x0, **kw):
+        n = {"k": 0}
+
+        def f(x):
+            n["k"] += 1
+            if n["k"] == 25:
+                raise KeyboardInterrupt
+            return fun(x)
+
+        return real(f, x0, **kw)
+
+    monkeypatch.setattr(opt, "minimize", interrupted)
+    r = fit((case.vertices, case.faces), case.camera, case.features, progress=False)
+    assert r.interrupted and "interrupted" in r.message
+    assert np.isfinite(r.extra["correspondence_loss"]) and np.isfinite(r.loss)
+    assert np.abs(r.vertices - case.vertices).max() > 1e-4  # moved from the start
