@@ -171,6 +171,68 @@ def _check_layout(feats: np.ndarray, cam: Camera, features_name) -> None:
                                         f"expected [L, A, h, w]{hint}")
 
 
+@dataclass
+class FitProblem:
+    """Everything :func:`fit` sets up before optimising (for tools such as ``compare``).
+
+    built: the :class:`~md_classic.models.build.BuiltModel`; objective: the exact
+    ReferenceObjective; reference: the reprojected reference features; camera: the camera at
+    feature resolution (fitting frame); features: [L, A, h, w]; timings: setup seconds.
+    """
+
+    built: object
+    objective: ReferenceObjective
+    reference: object
+    camera: Camera
+    features: np.ndarray
+    reference_frame: int
+    normalization: dict
+    timings: dict
+
+
+def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
+                  image_size=None, weights: LossWeights | None = None, max_vertices: int = 8000,
+                  backend: str = "open3d", betas=None, render_loss: str = "cosine") -> FitProblem:
+    """Load and check the inputs, build the model in its fitting frame, reproject the reference
+    frame and build the exact reference objective (arguments as :func:`fit`)."""
+    V_in, F_in, mesh_name, cam_video, normalise, camera_name, feats, features_name = \
+        _load_inputs(mesh, camera, features, image_size, load_mesh_file=(model == "njf"))
+    L, A, h, w = feats.shape
+    if not 0 <= reference_frame < L:
+        raise InputError(features_name, f"reference frame {reference_frame} is outside the video's "
+                                        f"frames 0..{L - 1}")
+    if L < 2:
+        raise InputError(features_name, "the feature video has a single frame; nothing to animate")
+
+    timings = {}
+    t = time.perf_counter()
+    built = _build_model(model, mesh, V_in, F_in, cam_video, normalise, max_vertices, betas)
+    anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
+    V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
+    normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
+                     "note": "fitting frame = input * scale + offset"}
+    timings["model_setup"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    if render_loss == "mse":  # RGB baseline: raw colours, no per-pixel normalisation
+        ref_map = np.asarray(feats[reference_frame], np.float32).reshape(A, -1).T.reshape(h, w, A)
+    else:
+        ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
+    reference = reproject_reference(V_fit, F_fit, ref_map, cam_video, backend)
+    if not reference.visible_vertices.any():
+        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
+                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
+    if len(reference.render_faces) == 0:
+        raise InputError(camera_name, "the camera sees too little of the mesh: no face has all "
+                                      "three vertices visible")
+    cam_feat = cam_video.scaled((h, w))
+    ref_obj = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend,
+                                 render_loss=render_loss)
+    timings["reprojection"] = time.perf_counter() - t
+
+    return FitProblem(built, ref_obj, reference, cam_feat, feats, reference_frame, normalization, timings)
+
+
 def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         image_size: tuple[int, int] | None = None, weights: LossWeights | dict | None = None,
         n_basis: int | None = None, options: OptimizeOptions | None = None,
@@ -207,39 +269,14 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         raise InputError(None, f"unknown objective {objective!r}; available: {', '.join(OBJECTIVES)}")
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
-    V_in, F_in, mesh_name, cam_video, normalise, camera_name, feats, features_name = \
-        _load_inputs(mesh, camera, features, image_size, load_mesh_file=(model == "njf"))
-    L, A, h, w = feats.shape
-    if not 0 <= reference_frame < L:
-        raise InputError(features_name, f"reference frame {reference_frame} is outside the video's "
-                                        f"frames 0..{L - 1}")
-    if L < 2:
-        raise InputError(features_name, "the feature video has a single frame; nothing to animate")
-
-    t = time.perf_counter()
-    built = _build_model(model, mesh, V_in, F_in, cam_video, normalise, max_vertices, betas)
-    anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
-    V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
-    normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
-                     "note": "fitting frame = input * scale + offset"}
-    timings["model_setup"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    if render_loss == "mse":  # RGB baseline: raw colours, no per-pixel normalisation
-        ref_map = np.asarray(feats[reference_frame], np.float32).reshape(A, -1).T.reshape(h, w, A)
-    else:
-        ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
-    reference = reproject_reference(V_fit, F_fit, ref_map, cam_video, backend)
-    if not reference.visible_vertices.any():
-        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
-                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
-    if len(reference.render_faces) == 0:
-        raise InputError(camera_name, "the camera sees too little of the mesh: no face has all "
-                                      "three vertices visible")
-    cam_feat = cam_video.scaled((h, w))
-    ref_obj = ReferenceObjective(anim, cam_feat, feats, reference, reference_frame, weights, backend,
-                                 render_loss=render_loss)
-    timings["reprojection"] = time.perf_counter() - t
+    prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
+                         image_size=image_size, weights=weights, max_vertices=max_vertices,
+                         backend=backend, betas=betas, render_loss=render_loss)
+    timings.update(prob.timings)
+    built, anim, ref_obj, reference = prob.built, prob.built.model, prob.objective, prob.reference
+    scale, offset, feats, cam_feat = built.scale, built.offset, prob.features, prob.camera
+    V_fit, normalization = np.asarray(anim.rest_vertices, np.float64), prob.normalization
+    L = feats.shape[0]
 
     K = default_n_basis(L) if n_basis is None else int(n_basis)
     B = cosine_basis(L, K, reference_frame)
@@ -282,9 +319,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     timings["finalise"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     return FitResult(
-        vertices=vertices, faces=F_fit.astype(np.int32), params=res.params.astype(np.float32),
+        vertices=vertices, faces=np.asarray(anim.faces).astype(np.int32), params=res.params.astype(np.float32),
         fit_error=fit_error, loss=res.fun, terms=res.terms, fit_vertices=fit_vertices.astype(np.float32),
-        camera=cam_video, model=model, reference_frame=reference_frame,
+        camera=built.camera, model=model, reference_frame=reference_frame,
         n_evaluations=res.n_evaluations, n_casts=res.n_casts, history=res.history, stages=res.stages,
         timings=timings, preprocessing=list(built.notes), normalization=normalization,
         interrupted=res.interrupted, message=res.message,

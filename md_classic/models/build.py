@@ -36,6 +36,7 @@ class BuiltModel:
     write_glb: Callable | None = None
     joints: Callable | None = None
     joint_names: list | None = None
+    kept_vertex_index: np.ndarray | None = None  # input vertex of each fitted one (None: remeshed)
 
 
 def camera_to_fitting_frame(camera: Camera, scale: float, offset: np.ndarray) -> Camera:
@@ -63,7 +64,7 @@ def build_njf(vertices, faces, camera: Camera, normalise: bool, max_vertices: in
     V_fit = np.asarray(prepared.vertices, np.float64)
     F_fit = np.asarray(prepared.faces, np.int64)
     return BuiltModel(NJFModel(V_fit, F_fit), float(scale), np.asarray(offset, float), camera, F_fit,
-                      list(prepared.notes))
+                      list(prepared.notes), kept_vertex_index=prepared.kept_vertex_index)
 
 
 def _rig_frame(model, camera: Camera, normalise: bool, scale, offset):

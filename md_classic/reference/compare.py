@@ -53,63 +53,21 @@ class Problem:
 
 def build_problem(mesh, camera, features, *, reference_frame: int = 0, image_size=None,
                   weights: LossWeights | dict | None = None, max_vertices: int = 8000,
-                  backend: str = "open3d") -> Problem:
-    """Load the inputs and build the model and objective as ``md_classic.fit.fit`` does.
-
-    (A copy of fit's set-up stages, which ``fit`` does not return; the caller checks that the
-    fitted faces agree with fit's.)
-    """
-    from md_classic.camera import load_camera
-    from md_classic.models.njf import NJFModel
-    from md_classic.models.prepare import prepare_mesh
-    from md_classic.objective import ReferenceObjective, unit_features
-    from md_classic.reproject import reproject_reference
+                  backend: str = "open3d", model: str = "njf", betas=None) -> Problem:
+    """The model and exact objective exactly as :func:`md_classic.fit.fit` builds them
+    (through :func:`md_classic.fit.setup_problem`, which ``fit`` itself uses)."""
+    from md_classic.fit import setup_problem
 
     t0 = time.perf_counter()
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
-    if isinstance(mesh, (str, os.PathLike)):
-        from md_classic.io.mesh import load_mesh
-
-        V, F = load_mesh(mesh)
-    else:
-        V, F = (np.asarray(a) for a in mesh)
-    V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
-    if isinstance(camera, (str, os.PathLike)):
-        cam, normalise = load_camera(camera, image_size)
-    elif isinstance(camera, Camera):
-        cam, normalise = camera, False
-    else:
-        raise TypeError("camera must be a camera JSON path or a md_classic.camera.Camera")
-    if isinstance(features, (str, os.PathLike)):
-        from md_classic.io.features import load_features
-
-        feats = load_features(features)
-    else:
-        feats = np.asarray(features)
-    if feats.ndim != 4:
-        raise InputError(None, f"features must be [L, A, h, w], got shape {list(feats.shape)}")
-    L, A, h, w = feats.shape
-    if not 0 <= reference_frame < L:
-        raise InputError(None, f"reference frame {reference_frame} outside 0..{L - 1}")
-    if normalise:
-        from md_classic.io.mesh import normalize_like_reference
-
-        V, scale, offset = normalize_like_reference(V)
-    else:
-        scale, offset = 1.0, np.zeros(3)
-    prepared = prepare_mesh(V, F, max_vertices=max_vertices)
-    Vf, Ff = np.asarray(prepared.vertices, np.float64), np.asarray(prepared.faces, np.int64)
-    model = NJFModel(Vf, Ff)
-    ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
-    reference = reproject_reference(Vf, Ff, ref_map, cam, backend)
-    if len(reference.render_faces) == 0:
-        raise InputError(None, "the camera sees too little of the mesh: no face has all three "
-                               "vertices visible")
-    objective = ReferenceObjective(model, cam.scaled((h, w)), feats, reference, reference_frame,
-                                   weights, backend)
-    return Problem(model, objective, Ff, float(scale), np.asarray(offset, np.float64),
-                   prepared.kept_vertex_index, time.perf_counter() - t0)
+    prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
+                         image_size=image_size, weights=weights, max_vertices=max_vertices,
+                         backend=backend, betas=betas)
+    b = prob.built
+    kept = b.kept_vertex_index if model == "njf" else np.arange(len(b.model.rest_vertices))
+    return Problem(b.model, prob.objective, np.asarray(b.faces, np.int64), float(b.scale),
+                   np.asarray(b.offset, np.float64), kept, time.perf_counter() - t0)
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -156,7 +114,7 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
             reference_frame: int = 0, image_size=None, weights: LossWeights | dict | None = None,
             n_basis: int | None = None, options=None, max_vertices: int = 8000,
             backend: str = "open3d", threads: int | None = None, fit_kwargs: dict | None = None,
-            out_json=None, out_png=None, progress: bool = False) -> dict:
+            out_json=None, out_png=None, progress: bool = False, model: str = "njf") -> dict:
     """Run md_classic.fit and the torch reference optimiser on one case; return the report.
 
     mesh, camera, features, reference_frame, image_size, weights, n_basis, options
@@ -186,13 +144,13 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
         weights = LossWeights.from_dict(weights)
     problem = build_problem(mesh, camera, features, reference_frame=reference_frame,
                             image_size=image_size, weights=weights, max_vertices=max_vertices,
-                            backend=backend)
+                            backend=backend, model=model)
     obj = problem.objective
     L = obj.n_frames
     gt, gt_note = _ground_truth(problem, gt_vertices, L)
 
     # md_classic
-    md = fit(mesh, camera, features, model="njf", reference_frame=reference_frame,
+    md = fit(mesh, camera, features, model=model, reference_frame=reference_frame,
              image_size=image_size, weights=weights, n_basis=n_basis, options=options,
              max_vertices=max_vertices, backend=backend, progress=progress, **(fit_kwargs or {}))
     if md.faces.shape != problem.faces.shape or not np.array_equal(md.faces, problem.faces):
@@ -384,6 +342,8 @@ def add_compare_arguments(parser) -> None:
     parser.add_argument("--features", required=True, help="feature video [L, A, h, w] (as for fit)")
     parser.add_argument("--out", required=True,
                         help="output directory: compare.json and compare.png are written into it")
+    parser.add_argument("--model", default="njf", choices=["njf", "skin", "smpl", "smal", "flame"],
+                        help="animation model (as for fit)")
     parser.add_argument("--gt-vertices", default=None,
                         help="optional .npy [L, N, 3] ground-truth vertices (input coordinates) for PVE")
     parser.add_argument("--reference-frame", type=int, default=0, help="frame the mesh's pose matches")
@@ -436,7 +396,7 @@ def run_compare(args) -> int:
                      evaluate_every=args.eval_every, torch_time_limit=args.torch_time_limit,
                      reference_frame=args.reference_frame, image_size=size, weights=weights,
                      n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
-                     backend=args.backend, threads=args.threads,
+                     backend=args.backend, threads=args.threads, model=args.model,
                      fit_kwargs={"objective": args.md_objective} if args.md_objective else None,
                      out_json=os.path.join(out, "compare.json"),
                      out_png=os.path.join(out, "compare.png"), progress=not args.quiet)
