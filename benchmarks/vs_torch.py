@@ -1,11 +1,14 @@
-"""md_classic's fit vs the published torch optimiser on the built-in demo case.
+"""md_classic's fit vs the published torch optimiser on one case (demo creature or CesiumMan).
 
 The demo case (md_classic.synthetic.make_case(n_frames=16, feature_size=(88, 160),
 n_channels=64, noise=0.02): the procedural creature, 1538 vertices, a known sway) is fitted
 by both; both results are scored with md_classic's exact objective. Prints the table and
 writes benchmarks/results/vs_torch.json and vs_torch.png (exact objective vs wall time).
 
-    python benchmarks/vs_torch.py [--iters 1001] [--threads 1]
+    python benchmarks/vs_torch.py [--case creature|cesium_walk] [--iters 1001] [--threads 1]
+
+``--case cesium_walk`` uses benchmarks/pose_fitting.py's CesiumMan walk (skin model, 16
+frames, 88x160, 64 channels, noise 0.02; needs ../shared/data).
 
 Torch runs with one intra-op thread by default: on a shared 2-core machine two OpenMP
 threads contend with other processes and run several times slower (one run, one machine;
@@ -33,28 +36,45 @@ def main(argv=None) -> dict:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--eval-every", type=int, default=25)
     ap.add_argument("--layout", default="contiguous", choices=["contiguous", "reference"])
+    ap.add_argument("--case", default="creature", choices=["creature", "cesium_walk"])
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = ap.parse_args(argv)
 
     t = time.perf_counter()
-    case = make_case(n_frames=16, feature_size=(88, 160), n_channels=64, noise=0.02)
+    if args.case == "creature":
+        case = make_case(n_frames=16, feature_size=(88, 160), n_channels=64, noise=0.02)
+        inputs = dict(mesh=(case.vertices, case.faces), camera=case.camera, features=case.features,
+                      gt_vertices=case.gt_frames, model="njf")
+        label = "make_case(n_frames=16, feature_size=(88, 160), n_channels=64, noise=0.02)"
+    else:
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("pf", os.path.join(os.path.dirname(__file__), "pose_fitting.py"))
+        pf = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(pf)
+        c = pf.case_cesium_walk(0.02)
+        if c is None:
+            sys.exit("CesiumMan not found (../shared/data or MD_CLASSIC_DATA)")
+        inputs = dict(mesh=c["mesh"], camera=c["camera"], features=c["features"],
+                      gt_vertices=c["gt_vertices"], model="skin")
+        label = "pose_fitting.case_cesium_walk(noise=0.02)"
     t_case = time.perf_counter() - t
     load_before = os.getloadavg()
-    report = compare((case.vertices, case.faces), case.camera, case.features,
-                     gt_vertices=case.gt_frames, iters=args.iters, lr=args.lr, seed=args.seed,
+    report = compare(inputs["mesh"], inputs["camera"], inputs["features"], model=inputs["model"],
+                     gt_vertices=inputs["gt_vertices"], iters=args.iters, lr=args.lr, seed=args.seed,
                      layout=args.layout, threads=args.threads, evaluate_every=args.eval_every,
                      progress=False)
-    report["benchmark"] = {"case": "make_case(n_frames=16, feature_size=(88, 160), n_channels=64, "
-                                   "noise=0.02)", "case_seconds": t_case,
+    report["benchmark"] = {"case": label, "case_seconds": t_case,
                            "load_average_before": list(load_before),
                            "load_average_after": list(os.getloadavg()),
                            "cpu_count": os.cpu_count()}
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "vs_torch.json"), "w", encoding="utf-8") as fh:
+    stem = "vs_torch" if args.case == "creature" else f"vs_torch_{args.case}"
+    with open(os.path.join(args.out, stem + ".json"), "w", encoding="utf-8") as fh:
         json.dump(report, fh, indent=2, default=_json_default)
     from md_classic.reference.compare import write_loss_plot
 
-    write_loss_plot(os.path.join(args.out, "vs_torch.png"), report)
+    write_loss_plot(os.path.join(args.out, stem + ".png"), report)
     print(format_table(report))
     print(f"(torch: {args.iters} iterations, lr {args.lr}, {args.threads} thread(s); load average "
           f"{load_before[0]:.1f} -> {os.getloadavg()[0]:.1f})")
