@@ -193,6 +193,30 @@ def run_torch(case, iters):
     return run_published(case, iters=iters, evaluate=evaluate)
 
 
+def markdown_table(results) -> str:
+    """README table: one line per (case, noise), ratio over static per row, plus default's details."""
+    by = {}
+    for r in results:
+        by.setdefault((r["case"], r["noise"]), {})[r["row"]] = r
+    lines = ["| case | noise | default (correspondence) | reference objective | RGB (MSE) | "
+             "default: metric / PA / Accel (mean +- std) | default time |",
+             "|---|---|---|---|---|---|---|"]
+    for (case, noise), rows in by.items():
+        d = rows.get("md_default")
+        if d is None:
+            continue
+        pa = "PA_MPJPE" if "PA_MPJPE" in d else "PA_PVE"
+        key = d["metric"]
+
+        def ratio(name):
+            return f"{rows[name]['ratio']:.3f}" if name in rows and rows[name] else "-"
+
+        lines.append(f"| {case} | {noise} | **{ratio('md_default')}** | {ratio('md_reference')} | {ratio('rgb_mse')} | "
+                     f"{key} {d[key]:.4f}+-{d[key + '_std']:.4f} / {d[pa]:.4f}+-{d[pa + '_std']:.4f} / "
+                     f"{d['Accel']:.4f}+-{d['Accel_std']:.4f} | {d['seconds']:.1f} s |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(CASES))
@@ -201,7 +225,12 @@ def main(argv=None):
     ap.add_argument("--no-rgb", action="store_true", help="skip the RGB (MSE) baseline row")
     ap.add_argument("--torch-iters", type=int, default=1001)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pose_fitting.json"))
+    ap.add_argument("--markdown", default=None, help="print the README table of an existing results JSON")
     args = ap.parse_args(argv)
+    if args.markdown:
+        with open(args.markdown) as fh:
+            print(markdown_table(json.load(fh)))
+        return None
     results = []
     for name in args.cases.split(","):
         for noise in (float(x) for x in args.noise.split(",")):
@@ -215,8 +244,7 @@ def main(argv=None):
             rows = {"static": dict(evaluate(case, static_v, static_j), seconds=0.0)}
             rows["md_reference"] = run_md(case, "reference")
             rows["md_correspondence"] = run_md(case, "correspondence")
-            # the default objective is one of the two (reference for NJF, correspondence for rigs)
-            rows["md_default"] = rows["md_reference" if case["model"] == "njf" else "md_correspondence"]
+            rows["md_default"] = rows["md_correspondence"]  # the default objective
             if not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video, same driver
                 rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
             if args.torch:
@@ -237,6 +265,7 @@ def main(argv=None):
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
     print(f"wrote {args.out}")
+    print(markdown_table(results))
     return results
 
 
