@@ -22,6 +22,7 @@ import scipy.sparse as sp
 
 from .camera import Camera, project
 from .render import EPS
+from .reproject import bilinear_weights
 
 
 @dataclass
@@ -52,27 +53,6 @@ class Matches:
                         "median_cos": float(np.median(self.cos[l][keep])) if keep.any() else float("nan"),
                         "median_fb_px": float(np.median(self.fb_error[l][keep])) if keep.any() else float("nan")})
         return out
-
-
-def bilinear_weights(xy: np.ndarray, size: tuple[int, int]) -> sp.csr_matrix:
-    """[n, h*w] sparse bilinear interpolation weights at pixel-index coordinates xy [n, 2].
-
-    Taps outside the map get no weight (zero padding, as grid_sample).
-    """
-    h, w = size
-    x0, y0 = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
-    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
-    rows, cols, vals = [], [], []
-    n = len(xy)
-    for dy, wy in ((0, 1 - fy), (1, fy)):
-        for dx, wx in ((0, 1 - fx), (1, fx)):
-            yy, xx = y0 + dy, x0 + dx
-            ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w) & (wy * wx > 0)
-            rows.append(np.flatnonzero(ok))
-            cols.append((yy * w + xx)[ok])
-            vals.append((wy * wx)[ok])
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(n, h * w))
 
 
 def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
@@ -182,7 +162,12 @@ def geman_mcclure(e2: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.nd
     return rho, drho
 
 
-ROBUST = {"huber": huber, "geman_mcclure": geman_mcclure, "l2": lambda e2, s=1.0: (0.5 * e2, 0.5 + 0 * e2)}
+def l2(e2: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Plain least squares ``e^2 / 2`` -> (rho, d rho / d e2)."""
+    return 0.5 * e2, np.full_like(e2, 0.5)
+
+
+ROBUST = {"huber": huber, "geman_mcclure": geman_mcclure, "l2": l2}
 
 
 def reprojection_loss(uv: np.ndarray, target: np.ndarray, weight: np.ndarray, robust: str = "huber",

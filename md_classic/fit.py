@@ -302,8 +302,6 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
             timings["refinement"] = time.perf_counter() - t
             extra["refinement_terms"] = r2.terms
             res = r2
-        res.fun, res.terms = ref_obj.value(res.params)
-        res.n_casts = ref_obj.n_casts
     else:
         t = time.perf_counter()
         res = minimize_frozen(ref_obj, B, options, progress=progress)
@@ -312,8 +310,12 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     extra["match_stats"] = matches.stats()
 
     t = time.perf_counter()
+    # One cast of the result gives the exact reference objective and the per-frame fit error.
+    final_casts = ref_obj.cast(res.params)
+    res.fun, _, res.terms = ref_obj.value_and_grad(res.params, final_casts, grad=False)
+    res.n_casts = ref_obj.n_casts
     fit_vertices = anim.vertices(res.params)
-    fit_error = ref_obj.fit_error(res.params)
+    fit_error = ref_obj.fit_error(res.params, final_casts)
     extra["quality"] = frame_quality(matches, fit_vertices, cam_feat, fit_error, reference_frame)
     vertices = ((fit_vertices - offset) / scale).astype(np.float32)
     timings["finalise"] = time.perf_counter() - t

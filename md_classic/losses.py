@@ -6,7 +6,7 @@ term lives in :mod:`md_classic.objective` because it needs the face buffers.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -48,9 +48,10 @@ class FrameCast:
 class CastSet(dict):
     """``{frame: FrameCast}`` for a window, with the frames' pixels stacked for batched evaluation.
 
-    ``stacked(frames, n_vertices)`` returns (rows, tri, dirs, s, gram, background_sum): the
-    foreground pixels of all frames in one array, ``tri`` indexing the [L_w * N, 3] stack of the
-    window's posed vertices. Cached, since the face ids are frozen between re-casts.
+    ``stacked(frames, n_vertices, dirs)`` returns (tri, dirs, s, gram, target_sq,
+    background_sum): the foreground pixels of all frames in one array, ``tri`` indexing the
+    [L_w * N, 3] stack of the window's posed vertices (``target_sq`` is None for the cosine
+    loss). Cached, since the face ids are frozen between re-casts.
     """
 
     def stacked(self, frames, n_vertices: int, dirs: np.ndarray):
@@ -64,6 +65,7 @@ class CastSet(dict):
                 np.concatenate([dirs[c.pixels] for c in cs]),
                 np.concatenate([c.s for c in cs]),
                 np.concatenate([c.gram for c in cs]),
+                None if not cs or cs[0].target_sq is None else np.concatenate([c.target_sq for c in cs]),
                 float(sum(c.background_sum for c in cs)),
             )
         return cache[key]
@@ -163,7 +165,8 @@ class ReferenceObjective:
 
     def cast_frame(self, vertices: np.ndarray, frame: int) -> FrameCast:
         """Ray-cast the rendered faces of one posed mesh [N, 3] and fix the face ids."""
-        ids = cast_face_ids(vertices, self.faces[self.render_faces], self.camera, self.backend).ravel()
+        ids = cast_face_ids(vertices, self.faces[self.render_faces], self.camera, self.backend,
+                            rays=(self.origin, self.dirs)).ravel()
         pixels = np.flatnonzero(ids >= 0)
         local = ids[pixels]
         faces = self.render_faces[local]
@@ -188,6 +191,20 @@ class ReferenceObjective:
 
     # ------------------------------------------------------------------ objective
 
+    def _distance(self, lam, s, gram, target_sq):
+        """Per-pixel render distance [F]: 1 - cos, or (mse) |I - t|^2 / A with
+        |I - t|^2 = b^T G b - 2 b . s + |t|^2."""
+        if self.render_loss == "cosine":
+            return 1.0 - foreground_cosine(lam, s, gram)
+        q = np.einsum("fi,fij,fj->f", lam, gram, lam) - 2 * np.sum(lam * s, axis=1) + target_sq
+        return q / self.n_channels
+
+    def _distance_vjp(self, lam, s, gram, g):
+        """VJP of :meth:`_distance` w.r.t. the barycentrics: g [F] -> [F, 3]."""
+        if self.render_loss == "cosine":
+            return foreground_cosine_vjp(lam, s, gram, -g)
+        return g[:, None] * (2 * np.einsum("fij,fj->fi", gram, lam) - 2 * s) / self.n_channels
+
     def value_and_grad(self, params: np.ndarray, casts: dict[int, FrameCast] | None = None,
                        frames=None, grad: bool = True):
         """Objective over the window ``frames`` (contiguous, default all) at params [L, P].
@@ -206,25 +223,16 @@ class ReferenceObjective:
         wt = self.weights
         N = V.shape[1]
         norm = wt.render / (Lw * self.h * self.w)
-        tri, dirs, s, gram, bg_sum = casts.stacked(frames, N, self.dirs)
+        tri, dirs, s, gram, tsq, bg_sum = casts.stacked(frames, N, self.dirs)
         Vflat = V.reshape(-1, 3)
         render_sum = bg_sum
         gV = np.zeros_like(Vflat) if grad else None
         if len(tri):
             tv = Vflat[tri]
             lam = ray_barycentrics(self.origin, dirs, tv)
-            if self.render_loss == "cosine":
-                cos = foreground_cosine(lam, s, gram)
-                render_sum += float(np.sum(1.0 - cos))
-            else:  # |I - t|^2 / A = (b^T G b - 2 b . s + |t|^2) / A
-                tsq = np.concatenate([casts[int(l)].target_sq for l in frames])
-                Gb = np.einsum("fij,fj->fi", gram, lam)
-                render_sum += float(np.sum(np.sum(lam * Gb, 1) - 2 * np.sum(lam * s, 1) + tsq)) / self.n_channels
-            if grad and self.render_loss == "mse":
-                g_lam = norm * (2 * Gb - 2 * s) / self.n_channels
-            elif grad:
-                g_lam = foreground_cosine_vjp(lam, s, gram, np.full(len(cos), -norm))
+            render_sum += float(np.sum(self._distance(lam, s, gram, tsq)))
             if grad:
+                g_lam = self._distance_vjp(lam, s, gram, np.full(len(tri), norm))
                 g_tri = ray_barycentrics_vjp(self.origin, dirs, tv, g_lam)
                 flat = tri.ravel()
                 for k in range(3):
@@ -248,22 +256,16 @@ class ReferenceObjective:
         v, _, terms = self.value_and_grad(params, None, frames, grad=False)
         return v, terms
 
-    def fit_error(self, params: np.ndarray) -> np.ndarray:
+    def fit_error(self, params: np.ndarray, casts: CastSet | None = None) -> np.ndarray:
         """[L] mean ``1 - cos`` (``"mse"``: squared error / A) over each frame's rendered
-        foreground at params [L, P]."""
+        foreground at params [L, P]; ``casts``: the face ids at ``params`` if already cast."""
         V = self.model.vertices(params)
-        out = np.zeros(self.n_frames)
+        out = np.full(self.n_frames, np.nan)
         for l in range(self.n_frames):
-            c = self.cast_frame(V[l], l)
+            c = casts[l] if casts is not None else self.cast_frame(V[l], l)
             if len(c.pixels):
                 lam = ray_barycentrics(self.origin, self.dirs[c.pixels], V[l][c.tri])
-                if self.render_loss == "cosine":
-                    out[l] = float(np.mean(1.0 - foreground_cosine(lam, c.s, c.gram)))
-                else:
-                    q = np.einsum("fi,fij,fj->f", lam, c.gram, lam) - 2 * np.sum(lam * c.s, 1) + c.target_sq
-                    out[l] = float(np.mean(q)) / self.n_channels
-            else:
-                out[l] = np.nan
+                out[l] = float(np.mean(self._distance(lam, c.s, c.gram, c.target_sq)))
         return out
 
 
@@ -295,51 +297,60 @@ class CorrespondenceObjective:
         self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
 
-    def regularizer_grad(self, params: np.ndarray, frames=None):
-        """(value, gradient [L, P], terms) of the regulariser part alone."""
-        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
-        P = params[frames]
-        V = self.model.vertices(P)
-        reg, gV, gP = regularizers(self.model, P, V, self.camera, self.reference_delta, self.weights, True)
-        if self._normals is not None:
-            jgrp = self.model.group(self.model.jacobian_group)
-            reg["isometry"] = losses.isometry_loss(P, jgrp, self._normals, self.isometry_weight)
-            gP = gP + losses.isometry_loss_vjp(P, jgrp, self._normals, self.isometry_weight)
-        G = np.zeros_like(params, dtype=np.float64)
-        G[frames] = self.model.vertices_vjp(P, gV) + gP
-        return float(sum(reg.values())), G, reg
-
-    def value_and_grad(self, params: np.ndarray, frames=None, grad: bool = True):
-        """Objective over ``frames`` (default all) at params [L, P] -> (value, grad [L, P], terms)."""
+    def _match_term(self, V, frames, grad):
+        """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V."""
         from .camera import project, project_vjp
         from .correspond import reprojection_loss, reprojection_loss_vjp
 
-        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
-        P = params[frames]
-        V = self.model.vertices(P)
         idx = self.matches.vertices
         X = V[:, idx]
         uv, _ = project(X, self.camera)
         tgt, wgt = self.matches.uv[frames], self.matches.weight[frames]
-        terms = {"matches": self.match_weight * reprojection_loss(uv, tgt, wgt, self.robust, self.scale)}
-        reg, gV_reg, gP_reg = regularizers(self.model, P, V, self.camera, self.reference_delta,
-                                           self.weights, grad)
-        terms.update(reg)
+        value = self.match_weight * reprojection_loss(uv, tgt, wgt, self.robust, self.scale)
+        if not grad:
+            return value, None
+        g_uv = reprojection_loss_vjp(uv, tgt, wgt, self.robust, self.scale, self.match_weight)
+        gV = np.zeros_like(V)
+        gV[:, idx] = project_vjp(X, self.camera, g_uv)
+        return value, gV
+
+    def _regularizer_terms(self, P, V, grad):
+        """The reference regularisers plus the optional NJF isometry prior: (terms, gV, gP)."""
+        terms, gV, gP = regularizers(self.model, P, V, self.camera, self.reference_delta,
+                                     self.weights, grad)
         if self._normals is not None:
             jgrp = self.model.group(self.model.jacobian_group)
             terms["isometry"] = losses.isometry_loss(P, jgrp, self._normals, self.isometry_weight)
+            if grad:
+                gP = gP + losses.isometry_loss_vjp(P, jgrp, self._normals, self.isometry_weight)
+        return terms, gV, gP
+
+    def match_value_and_grad(self, params: np.ndarray, frames=None, grad: bool = True):
+        """The match term alone over ``frames``: (value, gradient [L, P] or None)."""
+        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
+        P = params[frames]
+        V = self.model.vertices(P)
+        value, gV = self._match_term(V, frames, grad)
+        if not grad:
+            return value, None
+        G = np.zeros_like(params, dtype=np.float64)
+        G[frames] = self.model.vertices_vjp(P, gV)
+        return value, G
+
+    def value_and_grad(self, params: np.ndarray, frames=None, grad: bool = True):
+        """Objective over ``frames`` (default all) at params [L, P] -> (value, grad [L, P], terms)."""
+        frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
+        P = params[frames]
+        V = self.model.vertices(P)
+        match, gV_match = self._match_term(V, frames, grad)
+        terms, gV_reg, gP_reg = self._regularizer_terms(P, V, grad)
+        terms = {"matches": match, **terms}
         value = float(sum(terms.values()))
         self.n_evaluations += 1
         if not grad:
             return value, None, terms
-        if self._normals is not None:
-            gP_reg = gP_reg + losses.isometry_loss_vjp(P, jgrp, self._normals, self.isometry_weight)
-        g_uv = reprojection_loss_vjp(uv, tgt, wgt, self.robust, self.scale, self.match_weight)
-        gV = gV_reg
-        gV[:, idx] += project_vjp(X, self.camera, g_uv)
-        gP = self.model.vertices_vjp(P, gV) + gP_reg
         G = np.zeros_like(params, dtype=np.float64)
-        G[frames] = gP
+        G[frames] = self.model.vertices_vjp(P, gV_match + gV_reg) + gP_reg
         return value, G, terms
 
 
@@ -373,19 +384,12 @@ class RefinementObjective:
 
     def value_and_grad(self, params, casts=None, frames=None, grad: bool = True):
         v, g, terms = self.reference.value_and_grad(params, casts, frames, grad)
-        cw = self.correspondence.match_weight
-        self.correspondence.match_weight = self.match_weight * cw
-        try:
-            # only the match term: the regularisers are already in the reference objective
-            c, gc, cterms = self.correspondence.value_and_grad(params, frames, grad)
-        finally:
-            self.correspondence.match_weight = cw
-        m = cterms["matches"]
+        # only the match term: the regularisers are already in the reference objective
+        m, gm = self.correspondence.match_value_and_grad(params, frames, grad)
+        m *= self.match_weight
         terms = dict(terms, matches=m)
         if grad:
-            # gradient of the match term alone = total minus the regularisers' share
-            _, greg, _ = self.correspondence.regularizer_grad(params, frames)
-            g = g + gc - greg
+            g = g + self.match_weight * gm
         return v + m, g, terms
 
     def value(self, params, frames=None):

@@ -176,14 +176,17 @@ def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None 
     coeffs = np.zeros((K, P)) if start is None else start.copy()
     history, stages = [], []
     state = {"done": 0, "best": None, "best_val": np.inf, "stage": ""}
+    final = None  # (value, terms) at ``coeffs`` once a stage has evaluated it
     interrupted, message = False, "converged"
 
     class _TimeUp(Exception):
         pass
 
     def fun(x):
-        c = x.reshape(K, P)
-        v, g, _ = objective.value_and_grad(expand(basis, c, p_init))
+        v, g, _ = objective.value_and_grad(expand(basis, x.reshape(K, P), p_init))
+        state["last"] = v
+        if v < state["best_val"]:  # the best point evaluated in this stage (kept on Ctrl-C)
+            state["best_val"], state["best"] = v, x.copy()
         return v, expand_vjp(basis, g).ravel()
 
     def callback(xk):
@@ -200,23 +203,16 @@ def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None 
             state["stage"] = f"matches {si}/{len(opt.schedule)} ({robust})"
             st = time.perf_counter()
             ev0 = objective.n_evaluations
-
-            def fun_tracked(x):
-                v, g = fun(x)
-                state["last"] = v
-                if v < state["best_val"]:
-                    state["best_val"], state["best"] = v, x.copy()
-                return v, g
-
             state["best_val"], state["best"] = np.inf, None
             try:
-                res = minimize(fun_tracked, coeffs.ravel(), jac=True, method="L-BFGS-B", callback=callback,
+                res = minimize(fun, coeffs.ravel(), jac=True, method="L-BFGS-B", callback=callback,
                                options={"maxiter": iters, "maxcor": 20})
                 coeffs = res.x.reshape(K, P)
             except _TimeUp:
                 coeffs = state["best"].reshape(K, P)
                 message = "time limit reached"
             v, _, terms = objective.value_and_grad(expand(basis, coeffs, p_init), grad=False)
+            final = (v, terms)
             history.append({"time": time.perf_counter() - t0, "evaluations": objective.n_evaluations,
                             "loss": v, "stage": robust})
             stages.append({"stage": state["stage"], "robust": robust, "loss": v, "terms": terms,
@@ -229,8 +225,11 @@ def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None 
         interrupted, message = True, "interrupted; best result so far kept"
         if state["best"] is not None:
             coeffs = state["best"].reshape(K, P)
+        final = None
     bar.close()
     params = expand(basis, coeffs, p_init)
-    v, _, terms = objective.value_and_grad(params, grad=False)
+    if final is None:
+        final = objective.value_and_grad(params, grad=False)[::2]
+    v, terms = final
     return OptimizeResult(coeffs, params, v, terms, objective.n_evaluations, 0, history, stages,
                           interrupted, message)

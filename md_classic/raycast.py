@@ -92,16 +92,16 @@ def _cast_embreex(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dir
 
 
 def cast_face_ids(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
-                  backend: str = "open3d") -> np.ndarray:
+                  backend: str = "open3d", rays=None) -> np.ndarray:
     """Index of the nearest face hit by each pixel's ray: [H, W] int32, -1 on misses.
 
-    vertices: [N, 3] world positions; faces: [M, 3] vertex indices (the faces that may be hit).
-    No back-face culling.
+    vertices: [N, 3] world positions; faces: [M, 3] vertex indices (the faces that may be hit);
+    rays: ``pixel_rays(camera)`` if the caller already has them. No back-face culling.
     """
     H, W = camera.image_size
     if len(faces) == 0:
         return np.full((H, W), -1, dtype=np.int32)
-    origin, dirs = pixel_rays(camera)
+    origin, dirs = pixel_rays(camera) if rays is None else rays
     if backend == "open3d":
         ids = _cast_open3d(vertices, faces, origin, dirs)
     elif backend == "embreex":
@@ -148,13 +148,13 @@ def cast_face_buffer(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
 
     vertices: [N, 3]; faces: [M, 3]. ``face_id`` indexes ``faces``.
     """
-    face_id = cast_face_ids(vertices, faces, camera, backend)
+    origin, dirs = pixel_rays(camera)
+    face_id = cast_face_ids(vertices, faces, camera, backend, rays=(origin, dirs))
     H, W = camera.image_size
     bary = np.zeros((H * W, 3), dtype=np.float32)
     depth = np.full(H * W, np.inf, dtype=np.float32)
     pix = np.flatnonzero(face_id.ravel() >= 0)
     if len(pix):
-        origin, dirs = pixel_rays(camera)
         tri = np.asarray(vertices, dtype=np.float64)[faces[face_id.ravel()[pix]]]
         lam = ray_barycentrics(origin, dirs[pix], tri)
         bary[pix] = lam

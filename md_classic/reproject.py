@@ -65,6 +65,27 @@ def resize_matrix(n_in: int, n_out: int) -> sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=(n_out, n_in))
 
 
+def bilinear_weights(xy: np.ndarray, size: tuple[int, int]) -> sp.csr_matrix:
+    """[n, h*w] sparse bilinear interpolation weights at pixel-index coordinates xy [n, 2].
+
+    Taps outside the map get no weight (zero padding, as grid_sample).
+    """
+    h, w = size
+    x0, y0 = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+    fx, fy = xy[:, 0] - x0, xy[:, 1] - y0
+    rows, cols, vals = [], [], []
+    n = len(xy)
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            yy, xx = y0 + dy, x0 + dx
+            ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w) & (wy * wx > 0)
+            rows.append(np.flatnonzero(ok))
+            cols.append((yy * w + xx)[ok])
+            vals.append((wy * wx)[ok])
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(n, h * w))
+
+
 def sample_bilinear_align_corners(feature_map: np.ndarray, uv: np.ndarray,
                                   video_size: tuple[int, int]) -> np.ndarray:
     """torch ``grid_sample(mode='bilinear', align_corners=True, padding_mode='zeros')``.
@@ -75,17 +96,9 @@ def sample_bilinear_align_corners(feature_map: np.ndarray, uv: np.ndarray,
     """
     h, w, A = feature_map.shape
     H, W = video_size
-    x = (uv[:, 0] - 0.5) / (W - 1) * (w - 1)
-    y = (uv[:, 1] - 0.5) / (H - 1) * (h - 1)
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    fx, fy = x - x0, y - y0
-    out = np.zeros((len(uv), A), dtype=np.float64)
-    for dy, wy in ((0, 1 - fy), (1, fy)):
-        for dx, wx in ((0, 1 - fx), (1, fx)):
-            yy, xx = y0 + dy, x0 + dx
-            ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
-            out[ok] += (wy * wx)[ok, None] * feature_map[yy[ok], xx[ok]]
-    return out.astype(np.float32)
+    xy = np.stack([(uv[:, 0] - 0.5) / (W - 1) * (w - 1), (uv[:, 1] - 0.5) / (H - 1) * (h - 1)], axis=1)
+    out = bilinear_weights(xy, (h, w)) @ feature_map.reshape(h * w, A).astype(np.float64)
+    return np.asarray(out).astype(np.float32)
 
 
 def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndarray:
