@@ -40,3 +40,18 @@ class OffsetModel(AnimationModel):
 
     def vertices_vjp(self, params, g):
         return np.concatenate([g.reshape(len(g), -1), g.sum(axis=1)], axis=1)
+
+
+def render_simple(reference, faces, vertices, camera):
+    """The simple render path: ray-cast the rendered faces, interpolate, composite the background.
+
+    Returns (image [h, w, A], FaceBuffer) for posed vertices [N, 3] at ``camera``'s resolution.
+    """
+    from md_classic.raycast import cast_face_buffer
+    from md_classic.render import render_features
+
+    sub = faces[reference.render_faces]
+    buf = cast_face_buffer(vertices, sub, camera)
+    img = render_features(reference.vertex_features, sub, buf.face_id, buf.bary.astype(np.float64),
+                          reference.background)
+    return img, buf

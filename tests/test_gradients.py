@@ -137,8 +137,7 @@ def test_objective_window_gradient_is_zero_outside_window():
 
 def test_objective_mse_render_loss_gradient_and_simple_path():
     """The RGB baseline's MSE render loss: VJP, and equality with render-then-compare."""
-    from md_classic.raycast import cast_face_buffer
-    from md_classic.render import render_features
+    from helpers import render_simple
 
     V, F = icosphere(2)
     cam_video = front_camera((48, 64))
@@ -159,8 +158,6 @@ def test_objective_mse_render_loss_gradient_and_simple_path():
     Vs = model.vertices(p)
     total = 0.0
     for l in range(L):
-        sub = F[R.render_faces]
-        buf = cast_face_buffer(Vs[l], sub, cam)
-        img = render_features(R.vertex_features, sub, buf.face_id, buf.bary.astype(np.float64), R.background)
+        img, _ = render_simple(R, F, Vs[l], cam)
         total += np.sum((img - feats[l].reshape(A, -1).T.reshape(12, 16, A)) ** 2) / A
     assert abs(5.0 * total / (L * 12 * 16) - obj.value(p)[1]["render"]) < 1e-5 * obj.value(p)[1]["render"]

@@ -1,10 +1,9 @@
 """The fast (Gram) render loss equals the simple path: render the image, then cosine."""
 import numpy as np
 
-from helpers import OffsetModel, front_camera, icosphere
+from helpers import OffsetModel, front_camera, icosphere, render_simple
 from md_classic.objective import ReferenceObjective, unit_features
-from md_classic.raycast import cast_face_buffer
-from md_classic.render import cosine_distance, render_features
+from md_classic.render import cosine_distance
 from md_classic.reproject import reproject_reference
 
 
@@ -24,17 +23,14 @@ def test_fast_render_loss_equals_simple_path():
     Vs = model.vertices(p)
     total = 0.0
     for l in range(L):
-        sub = F[R.render_faces]
-        buf = cast_face_buffer(Vs[l], sub, cam)
-        img = render_features(R.vertex_features, sub, buf.face_id, buf.bary.astype(np.float64), R.background)
+        img, _ = render_simple(R, F, Vs[l], cam)
         target = unit_features(feats[l]).reshape(h, w, A)
         total += cosine_distance(img, target).sum()
     simple = 5.0 * total / (L * h * w)
     assert abs(simple - terms["render"]) < 1e-5 * simple
     # fit error (foreground mean) agrees with the simple path too
     fe = obj.fit_error(p)
-    buf = cast_face_buffer(Vs[1], F[R.render_faces], cam)
-    img = render_features(R.vertex_features, F[R.render_faces], buf.face_id, buf.bary.astype(np.float64), R.background)
+    img, buf = render_simple(R, F, Vs[1], cam)
     d = cosine_distance(img, unit_features(feats[1]).reshape(h, w, A))
     assert abs(d[buf.mask].mean() - fe[1]) < 1e-5
 
