@@ -2,13 +2,17 @@
 
 Ground-truth motions (CesiumMan's walk clip, procedural rigs, procedural NJF bends) are rendered
 as "perfect" feature videos (per-vertex feature field, 8x supersampled and average-pooled,
-plus noise) and fitted from frame 0. Rows: the static first frame, md_classic's default fit,
-md_classic on the exact reference objective, the correspondence fit, and (``--torch``) the
-published optimiser re-implemented in torch, and the paper's RGB baseline (a rendered colour
-video fitted with an MSE render loss by the same reference-objective driver). Columns: MPJPE (rigs) or PVE (NJF) as a fraction
-of the static baseline's, PA-MPJPE, PVE, Accel error, wall time.
+plus noise) and fitted from frame 0. Rows: the static first frame, (``--torch``) the published
+optimiser re-implemented in torch (md_classic.reference.compare.run_published), md_classic on
+the exact reference objective, the paper's RGB baseline (a rendered colour video fitted with an
+MSE render loss by the same reference-objective driver) and md_classic's default fit (the
+correspondence objective). Columns: MPJPE (rigs) or PVE (NJF) as a fraction of the static
+baseline's, PA-MPJPE, PVE, Accel error, wall time.
 
     python benchmarks/pose_fitting.py [--cases a,b] [--noise 0.02,0.1] [--torch] [--quick]
+
+``--quick``: smaller cases (8 frames, 44x80 features, 32 channels) for a smoke run; not the
+README's numbers.
 
 Prints a table and writes benchmarks/results/pose_fitting.json. One run, one machine (shared
 and noisy): compare rows within a run.
@@ -44,8 +48,10 @@ def _video(V, faces, rest, cam, fs, channels, noise, seed=0):
                                 supersample=8, noise=noise, background=bg, seed=seed)
 
 
-def rgb_video(case, fs=(88, 160), noise=0.02, seed=0):
-    """The paper's RGB baseline input: a smooth colour field in [0, 1], rendered, not normalised."""
+def rgb_video(case, fs=None, noise=0.02, seed=0):
+    """The paper's RGB baseline input: a smooth colour field in [0, 1], rendered, not normalised
+    (at the case's feature size unless ``fs`` is given)."""
+    fs = tuple(case["features"].shape[-2:]) if fs is None else fs
     V = case["gt_vertices"]
     colours = 0.5 + 0.5 * feature_field(V[0], 3, seed=seed + 11)
     bg = 0.5 + 0.5 * background_field(fs, 3, seed=seed + 12)
@@ -145,6 +151,8 @@ def case_bunny_bend(noise, fs=(88, 160), channels=64, L=16):
             "features": feats, "gt_vertices": gt, "gt_joints": None, "faces": F}
 
 
+QUICK = {"fs": (44, 80), "channels": 32, "L": 8}  # --quick case size
+
 CASES = {
     "cesium_walk": case_cesium_walk,
     "humanoid_walk": case_rig("humanoid", "walk"),
@@ -185,22 +193,27 @@ def run_md(case, objective, rgb=None):
     return m
 
 
-def run_torch(case, iters):
-    try:
-        from md_classic.reference.compare import run_published
-    except ImportError:
-        return None
-    return run_published(case, iters=iters, evaluate=evaluate)
+def run_torch(case, iters, threads=None):
+    from md_classic.reference.compare import run_published
+
+    return run_published(case, iters=iters, evaluate=evaluate, threads=threads)
+
+
+# (row, README column): the table's column order
+TABLE_ROWS = (("torch_published", "published optimiser (torch)"), ("md_reference", "reference objective"),
+              ("rgb_mse", "RGB (MSE)"), ("md_default", "default (correspondence)"))
 
 
 def markdown_table(results) -> str:
-    """README table: one line per (case, noise), ratio over static per row, plus default's details."""
+    """README table: one line per (case, noise): the static baseline's error, each row's ratio over
+    static ("—": not run), default / published (the default's ratio over the published
+    optimiser's), the default's details and the times of the default and the published optimiser."""
     by = {}
     for r in results:
         by.setdefault((r["case"], r["noise"]), {})[r["row"]] = r
-    lines = ["| case | noise | default (correspondence) | reference objective | RGB (MSE) | "
-             "default: metric / PA / Accel (mean +- std) | default time |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| case | noise | static error | " + " | ".join(label for _, label in TABLE_ROWS)
+             + " | default / published | default: metric / PA / Accel (mean +- std) | time: default / published |",
+             "|---|---|---|" + "---|" * len(TABLE_ROWS) + "---|---|---|"]
     for (case, noise), rows in by.items():
         d = rows.get("md_default")
         if d is None:
@@ -209,11 +222,17 @@ def markdown_table(results) -> str:
         key = d["metric"]
 
         def ratio(name):
-            return f"{rows[name]['ratio']:.3f}" if name in rows and rows[name] else "-"
+            return f"{rows[name]['ratio']:.3f}" if rows.get(name) else "—"
 
-        lines.append(f"| {case} | {noise} | **{ratio('md_default')}** | {ratio('md_reference')} | {ratio('rgb_mse')} | "
+        cells = [f"**{ratio(name)}**" if name == "md_default" else ratio(name) for name, _ in TABLE_ROWS]
+        t = rows.get("torch_published")
+        vs = f"{d['ratio'] / t['ratio']:.2f}" if t and t["ratio"] > 0 else "—"
+        st = rows.get("static")
+        static = f"{key} {st[key]:.4f}" if st else "—"
+        t_time = f"{t['seconds']:.1f} s" if t else "—"
+        lines.append(f"| {case} | {noise} | {static} | " + " | ".join(cells) + f" | {vs} | "
                      f"{key} {d[key]:.4f}+-{d[key + '_std']:.4f} / {d[pa]:.4f}+-{d[pa + '_std']:.4f} / "
-                     f"{d['Accel']:.4f}+-{d['Accel_std']:.4f} | {d['seconds']:.1f} s |")
+                     f"{d['Accel']:.4f}+-{d['Accel_std']:.4f} | {d['seconds']:.1f} s / {t_time} |")
     return "\n".join(lines)
 
 
@@ -223,18 +242,30 @@ def main(argv=None):
     ap.add_argument("--noise", default="0.02,0.1")
     ap.add_argument("--torch", action="store_true", help="also run the published optimiser (torch)")
     ap.add_argument("--no-rgb", action="store_true", help="skip the RGB (MSE) baseline row")
-    ap.add_argument("--torch-iters", type=int, default=1001)
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "pose_fitting.json"))
+    ap.add_argument("--torch-iters", type=int, default=1001, help="published optimiser iterations (default 1001)")
+    ap.add_argument("--torch-threads", type=int, default=1,
+                    help="torch threads (default 1: fastest on a shared 2-core machine, as vs_torch.py)")
+    ap.add_argument("--quick", action="store_true",
+                    help="smaller cases (8 frames, 44x80 features, 32 channels): a smoke run, not the README's numbers")
+    ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/pose_fitting.json, "
+                                                "pose_fitting_quick.json with --quick)")
     ap.add_argument("--markdown", default=None, help="print the README table of an existing results JSON")
     args = ap.parse_args(argv)
     if args.markdown:
         with open(args.markdown) as fh:
             print(markdown_table(json.load(fh)))
         return None
+    if args.out is None:
+        args.out = str(Path(__file__).parent / "results" / ("pose_fitting_quick.json" if args.quick else "pose_fitting.json"))
+    if args.torch:
+        try:
+            import torch  # noqa: F401
+        except ImportError:
+            sys.exit("--torch needs torch: pip install torch==2.13.0 (or: pip install -e '.[torch]')")
     results = []
     for name in args.cases.split(","):
         for noise in (float(x) for x in args.noise.split(",")):
-            case = CASES[name](noise)
+            case = CASES[name](noise, **QUICK) if args.quick else CASES[name](noise)
             if case is None:
                 print(f"{name}: skipped (data or module not available)", flush=True)
                 continue
@@ -242,13 +273,13 @@ def main(argv=None):
             static_v = np.repeat(case["gt_vertices"][:1], L, 0)
             static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
             rows = {"static": dict(evaluate(case, static_v, static_j), seconds=0.0)}
+            if args.torch:  # the published optimiser (torch reference)
+                rows["torch_published"] = run_torch(case, args.torch_iters, args.torch_threads)
             rows["md_reference"] = run_md(case, "reference")
-            rows["md_correspondence"] = run_md(case, "correspondence")
-            rows["md_default"] = rows["md_correspondence"]  # the default objective
             if not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video, same driver
                 rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
-            if args.torch:
-                rows["torch_published"] = run_torch(case, args.torch_iters)
+            rows["md_correspondence"] = run_md(case, "correspondence")
+            rows["md_default"] = rows["md_correspondence"]  # the default objective
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"
             base = rows["static"][key]
             for rname, m in rows.items():
@@ -256,7 +287,8 @@ def main(argv=None):
                     continue
                 m["ratio"] = m[key] / base if base > 0 else float("nan")
                 m = dict(m)
-                results.append({"case": name, "noise": noise, "row": rname, "metric": key, **m})
+                results.append({"case": name, "noise": noise, "row": rname, "metric": key,
+                                "quick": bool(args.quick), **m})
                 pa = "PA_MPJPE" if "PA_MPJPE" in m else "PA_PVE"
                 print(f"{name:>15} noise {noise:<5} {rname:>18}: {key}/static {m['ratio']:.3f}  "
                       f"{key} {m[key]:.4f}+-{m[key + '_std']:.4f}  PA {m[pa]:.4f}+-{m[pa + '_std']:.4f}  "

@@ -10,7 +10,8 @@ without torch; touching the torch-backed names below imports it.
   caster (as PyTorch3D's rasteriser supplies them to the torch code).
 * :mod:`.torch_optimizer` - the published optimiser: a time MLP, Adam, the growing-window
   curriculum, a fresh ray cast every iteration.
-* :mod:`.compare` - md_classic's fit and the torch optimiser side by side on one case.
+* :mod:`.compare` - md_classic's fit and the torch optimiser side by side on one case;
+  :func:`~.compare.run_published`, the torch optimiser on a pose-fitting benchmark case.
 """
 from __future__ import annotations
 
@@ -29,6 +30,8 @@ _EXPORTS = {
     "curriculum_schedule": "torch_optimizer",
     "frequency_encoding": "torch_optimizer",
     "compare": "compare",
+    "run_published": "compare",
+    "run_torch_reference": "compare",
     "add_compare_arguments": "compare",
     "run_compare": "compare",
 }

@@ -1,5 +1,7 @@
 """md_classic's fit and the published torch optimiser side by side on one case.
 
+:func:`run_published` runs the published optimiser alone on a pose-fitting benchmark case
+(``benchmarks/pose_fitting.py``) and scores it like md_classic's rows there.
 :func:`compare` runs :func:`md_classic.fit.fit` and
 :func:`md_classic.reference.torch_optimizer.fit_reference` on the same mesh, camera and
 features and scores both results with md_classic's exact objective (fresh ray casts at the
@@ -8,8 +10,9 @@ value of every loss term, the per-frame fit error and, given ground-truth vertic
 per-vertex error (PVE) of both and of the static first frame. It writes a JSON report and a
 loss-versus-time PNG (drawn with Pillow).
 
-This module imports torch only when :func:`compare` runs, so the CLI can register
-``md-classic compare`` (:func:`add_compare_arguments`, :func:`run_compare`) without torch.
+This module imports torch only when :func:`compare` or :func:`run_published` runs, so the CLI
+can register ``md-classic compare`` (:func:`add_compare_arguments`, :func:`run_compare`)
+without torch.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import json
 import os
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -33,9 +37,10 @@ TORCH_HINT = "pip install torch==2.13.0 (or: pip install -e '.[torch]')"
 class Problem:
     """The fitting problem exactly as :func:`md_classic.fit.fit` builds it.
 
-    model / objective: the NJF model and ReferenceObjective (fitting frame); scale, offset:
+    model / objective: the animation model and ReferenceObjective (fitting frame); scale, offset:
     fitting frame = input * scale + offset; kept_vertex_index: input index of each fitted
-    vertex (None after decimation); faces: [M, 3] of the fitted mesh.
+    vertex (None after decimation); faces: [M, 3] of the fitted mesh; joints: params [L, P] ->
+    joint positions [L, J, 3] in the input's units (rigs; None otherwise), as ``fit`` reports them.
     """
 
     model: object
@@ -45,6 +50,7 @@ class Problem:
     offset: np.ndarray
     kept_vertex_index: np.ndarray | None
     setup_seconds: float
+    joints: Callable | None = None
 
     def to_input(self, fit_vertices: np.ndarray) -> np.ndarray:
         """Fitting-frame vertices [..., 3] -> the input mesh's coordinates."""
@@ -67,7 +73,7 @@ def build_problem(mesh, camera, features, *, reference_frame: int = 0, image_siz
     b = prob.built
     kept = b.kept_vertex_index if model == "njf" else np.arange(len(b.model.rest_vertices))
     return Problem(b.model, prob.objective, np.asarray(b.faces, np.int64), float(b.scale),
-                   np.asarray(b.offset, np.float64), kept, time.perf_counter() - t0)
+                   np.asarray(b.offset, np.float64), kept, time.perf_counter() - t0, b.joints)
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -106,6 +112,92 @@ def _ground_truth(problem: Problem, gt_vertices, n_frames: int) -> tuple[np.ndar
                   f"correspondence with gt_vertices ({gt.shape[1]} vertices)")
 
 
+# ----------------------------------------------------------------------------- the torch run
+
+def _torch_dtype(dtype: str):
+    """torch's dtype for ``"float32"`` / ``"float64"``; InputError without torch or for others."""
+    try:
+        import torch
+    except ImportError as e:  # pragma: no cover - exercised only without torch
+        raise InputError(None, f"the torch reference needs torch ({e}); {TORCH_HINT}") from None
+    torch_dtype = {"float32": torch.float32, "float64": torch.float64}.get(str(dtype))
+    if torch_dtype is None:
+        raise InputError(None, f"dtype must be float32 or float64, got {dtype!r}")
+    return torch_dtype
+
+
+def run_torch_reference(problem: Problem, *, iters: int = 1001, lr: float = 5e-4, seed: int = 0,
+                        layout: str = "contiguous", dtype: str = "float32", evaluate=None,
+                        evaluate_every: int = 0, time_limit: float | None = None,
+                        progress: bool = False, threads: int | None = None):
+    """The published optimiser on ``problem``'s exact objective, through its torch twin.
+
+    Arguments as :func:`~md_classic.reference.torch_optimizer.fit_reference` (dtype:
+    ``"float32"`` as the torch code, or ``"float64"``). The torch objective compares only the
+    foreground plus precomputed background distances (same value as the full image, faster).
+    Returns (TorchFitResult, the TorchObjective, its set-up seconds).
+    """
+    torch_dtype = _torch_dtype(dtype)
+    from .torch_objective import TorchObjective
+    from .torch_optimizer import fit_reference
+
+    t0 = time.perf_counter()
+    tobj = TorchObjective.from_objective(problem.objective, dtype=torch_dtype, full_image=False)
+    setup = time.perf_counter() - t0
+    res = fit_reference(tobj, iters=iters, lr=lr, seed=seed, layout=layout, evaluate=evaluate,
+                        evaluate_every=evaluate_every, time_limit=time_limit, progress=progress,
+                        threads=threads)
+    return res, tobj, setup
+
+
+def run_published(case: dict, iters: int = 1001, evaluate=None, seed: int = 0, *, lr: float = 5e-4,
+                  layout: str = "contiguous", dtype: str = "float32", threads: int | None = None,
+                  progress: bool = False) -> dict | None:
+    """The published optimiser on one ``benchmarks/pose_fitting.py`` case, scored like its md rows.
+
+    case: {"mesh", "camera", "features", "model", "gt_vertices" [L, N, 3], "gt_joints"
+    [L, J, 3] or None, optional "image_size"} in the input's coordinates. The problem is built
+    exactly as :func:`md_classic.fit.fit` builds it for that case (same model, image size and
+    fitting frame, reference frame 0); the torch optimiser runs ``iters`` Adam iterations
+    (lr, seed, layout, dtype, threads: :func:`run_torch_reference`); the result is mapped back
+    to the input's coordinates (``(x - offset) / scale``, vertices in the input's vertex order;
+    joints as ``fit`` reports them).
+
+    Returns ``evaluate(case, vertices [L, N, 3], joints [L, J, 3] or None)`` (without
+    ``evaluate``: {"vertices", "joints"}) updated with ``seconds`` (wall time, set-up and the
+    final exact evaluation included, as for ``fit``), ``evaluations`` (iterations run),
+    ``optimisation_seconds``, ``reference_loss`` (md_classic's exact reference objective at the
+    final parameters, as ``fit`` reports ``loss``) and ``torch_loss`` (the torch objective's
+    value there, untimed). None when the fitted mesh does not correspond vertex for vertex to
+    ``gt_vertices`` (decimated or preprocessed), as the benchmark's md rows.
+    """
+    _torch_dtype(dtype)
+    t0 = time.perf_counter()
+    gt = np.asarray(case["gt_vertices"])
+    problem = build_problem(case["mesh"], case["camera"], case["features"],
+                            image_size=case.get("image_size"), model=case.get("model", "njf"))
+    kept = problem.kept_vertex_index
+    n_fit = problem.model.rest_vertices.shape[0]
+    if (gt.ndim != 3 or gt.shape[0] != problem.objective.n_frames or gt.shape[1] != n_fit
+            or kept is None or len(kept) != n_fit or not np.array_equal(np.sort(kept), np.arange(n_fit))):
+        return None
+    res, tobj, _ = run_torch_reference(problem, iters=iters, lr=lr, seed=seed, layout=layout,
+                                       dtype=dtype, progress=progress, threads=threads)
+    obj, params = problem.objective, res.params
+    reference_loss = float(obj.value_and_grad(params, obj.cast(params), grad=False)[0])
+    vertices = np.empty((len(params), n_fit, 3))
+    vertices[:, kept] = problem.to_input(problem.model.vertices(params))  # input vertex order
+    joints = None if problem.joints is None else np.asarray(problem.joints(params), np.float64)
+    seconds = time.perf_counter() - t0
+    gj = case.get("gt_joints")
+    if joints is not None and gj is not None and joints.shape != np.shape(gj):
+        return None
+    out = {"vertices": vertices, "joints": joints} if evaluate is None else dict(evaluate(case, vertices, joints))
+    out.update(seconds=seconds, evaluations=int(res.n_iterations), optimisation_seconds=float(res.seconds),
+               reference_loss=reference_loss, torch_loss=float(tobj.value(params)[0]))
+    return out
+
+
 # ----------------------------------------------------------------------------- compare
 
 def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: float = 5e-4,
@@ -128,18 +220,9 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
     ``md_classic.fit.fit`` (e.g. ``{"objective": "correspondence"}``). out_json / out_png:
     where to write the report and the loss-versus-time plot (skipped when None).
     """
-    try:
-        import torch
-
-        from .torch_objective import TorchObjective
-        from .torch_optimizer import fit_reference
-    except ImportError as e:  # pragma: no cover - exercised only without torch
-        raise InputError(None, f"the torch reference needs torch ({e}); {TORCH_HINT}") from None
+    _torch_dtype(dtype)  # torch present and the dtype valid, before any work
     from md_classic.fit import fit
 
-    torch_dtype = {"float32": torch.float32, "float64": torch.float64}.get(str(dtype))
-    if torch_dtype is None:
-        raise InputError(None, f"dtype must be float32 or float64, got {dtype!r}")
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
     problem = build_problem(mesh, camera, features, reference_frame=reference_frame,
@@ -158,12 +241,10 @@ def compare(mesh, camera, features, *, gt_vertices=None, iters: int = 1001, lr: 
                            "the two fits cannot be scored with one objective")
 
     # torch reference
-    t0 = time.perf_counter()
-    tobj = TorchObjective.from_objective(obj, dtype=torch_dtype, full_image=False)
-    torch_setup = time.perf_counter() - t0
-    res = fit_reference(tobj, iters=iters, lr=lr, seed=seed, layout=layout,
-                        evaluate=lambda p: obj.value(p)[0], evaluate_every=evaluate_every,
-                        time_limit=torch_time_limit, progress=progress, threads=threads)
+    res, _, torch_setup = run_torch_reference(
+        problem, iters=iters, lr=lr, seed=seed, layout=layout, dtype=dtype,
+        evaluate=lambda p: obj.value(p)[0], evaluate_every=evaluate_every,
+        time_limit=torch_time_limit, progress=progress, threads=threads)
 
     p_static = np.tile(problem.model.p_init, (L, 1))
     md_score = _score(problem, md.params, gt)
