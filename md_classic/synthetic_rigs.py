@@ -9,6 +9,8 @@ angles, joints and vertices.
   smooth union of tapered capsules around the bones, extracted by marching tetrahedra on a fine
   grid and decimated to ~3500 vertices; skinning weights fall off with the distance to each
   bone's capsule axis relative to its radius (4 influences per vertex at most).
+* :func:`make_smpl_sized_humanoid` - the humanoid at SMPL's size (24 joints in SMPL's tree and
+  order, exactly 6890 vertices and 13776 faces, or any other vertex count) for benchmarks.
 * :func:`humanoid_motion` ("walk", "jump", "wave") and :func:`quadruped_motion` ("walk") -
   per-frame axis-angle offsets relative to the rest pose and a root translation in metres;
   frame 0 is the rest pose exactly.
@@ -187,7 +189,8 @@ def _marching_tetrahedra(values: np.ndarray, origin: np.ndarray, h: float):
     return V, Fc
 
 
-def _capsule_surface(capsules: list[_Capsule], spacing: float, blend: float, n_faces: int):
+def _capsule_surface(capsules: list[_Capsule], spacing: float, blend: float, n_faces: int | None,
+                     n_vertices: int | None = None):
     """Closed mesh (V [N, 3], F [M, 3]) of the smooth union of capsules.
 
     The signed distance (``distance - radius``, times the smallest stretch so it stays a lower
@@ -197,6 +200,10 @@ def _capsule_surface(capsules: list[_Capsule], spacing: float, blend: float, n_f
     sign nor the shape. The marching-tetrahedra mesh is then decimated to ``n_faces`` triangles
     with quadric error metrics, which keeps the shape while making the triangles far more
     regular.
+
+    With ``n_vertices`` (instead of ``n_faces``) the result has exactly that many vertices and
+    ``2 n_vertices - 4`` faces: decimation stops a little short and :func:`_split_longest_edges`
+    adds the rest; the mesh is checked to be a closed, consistently oriented genus-0 surface.
     """
     def extent(c):
         return max(c.r0, c.r1) * float(c.scale.max())
@@ -220,10 +227,85 @@ def _capsule_surface(capsules: list[_Capsule], spacing: float, blend: float, n_f
         values[sl] = _smooth_min(sub, ((dist - rad) * c.scale.min()).reshape(sub.shape), blend)
     V, F = _marching_tetrahedra(values, origin, spacing)
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    if n_vertices is not None:
+        # a closed genus-0 surface has F = 2 V - 4; stop ~0.5% short and split edges up to V
+        n_faces = 2 * (int(n_vertices) - max(2, int(n_vertices) // 200)) - 4
     mesh = mesh.simplify_quadric_decimation(int(n_faces))
     mesh.remove_degenerate_triangles()
     mesh.remove_unreferenced_vertices()
-    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)
+    V, F = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.triangles, dtype=np.int64)
+    if n_vertices is not None:
+        _check_closed_genus0(F, len(V))
+        if len(V) > n_vertices:
+            raise RuntimeError(f"decimation left {len(V)} vertices, more than {n_vertices}")
+        V, F = _split_longest_edges(V, F, int(n_vertices) - len(V))
+        _check_closed_genus0(F, len(V))
+    return V, F
+
+
+def _directed_edges(F: np.ndarray) -> np.ndarray:
+    """The 3 M directed edges (a, b) of faces F [M, 3]; edge e belongs to face e % M."""
+    return np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+
+
+def _check_closed_genus0(F: np.ndarray, n_vertices: int) -> None:
+    """Raise unless F is a closed, consistently oriented, edge-manifold genus-0 surface
+    (every directed edge once, its reverse once, Euler characteristic 2, no unused vertex)."""
+    E = _directed_edges(F)
+    keys = E[:, 0] * n_vertices + E[:, 1]
+    rev = E[:, 1] * n_vertices + E[:, 0]
+    uniq = np.unique(keys)
+    ok = (len(uniq) == len(keys) and np.all(np.isin(rev, uniq))
+          and n_vertices - len(keys) // 2 + len(F) == 2
+          and len(np.unique(F)) == n_vertices)
+    if not ok:
+        raise RuntimeError("the capsule surface is not a closed genus-0 mesh")
+
+
+def _split_longest_edges(V: np.ndarray, F: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Add ``n`` vertices to a closed oriented mesh by splitting its longest edges at their
+    midpoints (each split: one vertex, two faces; orientation and genus are kept).
+
+    Edge (a, b) of faces (a, b, c) and (b, a, d) becomes the vertex m and the faces (a, m, c),
+    (m, b, c), (b, m, d), (m, a, d). Each round splits the longest edges no two of which share
+    a face, so the result does not depend on the order of the splits within a round.
+    """
+    V, F = V.copy(), F.copy()
+    while n > 0:
+        M = len(F)
+        E = _directed_edges(F)
+        face = np.arange(3 * M) % M
+        fwd = np.flatnonzero(E[:, 0] < E[:, 1])  # each undirected edge once
+        key = E[:, 0] * len(V) + E[:, 1]
+        order = np.argsort(key)
+        twin_of = order[np.searchsorted(key[order], E[fwd, 1] * len(V) + E[fwd, 0])]  # the (b, a) edge
+        length = np.linalg.norm(V[E[fwd, 0]] - V[E[fwd, 1]], axis=1)
+        used = np.zeros(M, bool)
+        chosen = []
+        for i in np.argsort(-length, kind="stable"):
+            f1, f2 = face[fwd[i]], face[twin_of[i]]
+            if used[f1] or used[f2]:
+                continue
+            used[f1] = used[f2] = True
+            chosen.append(i)
+            if len(chosen) == n:
+                break
+        new_V, new_F, drop = [], [], []
+        for k, i in enumerate(chosen):
+            e1, e2 = fwd[i], twin_of[i]
+            (a, b), f1, f2 = E[e1], face[e1], face[e2]
+            c = int(np.setdiff1d(F[f1], (a, b))[0])
+            d = int(np.setdiff1d(F[f2], (a, b))[0])
+            m = len(V) + k
+            new_V.append(0.5 * (V[a] + V[b]))
+            new_F += [(a, m, c), (m, b, c), (b, m, d), (m, a, d)]
+            drop += [f1, f2]
+        keep = np.ones(M, bool)
+        keep[drop] = False
+        V = np.concatenate([V, np.array(new_V)])
+        F = np.concatenate([F[keep], np.array(new_F, dtype=np.int64)])
+        n -= len(chosen)
+    return V, F
 
 
 # ----------------------------------------------------------------------------- rig building
@@ -266,10 +348,12 @@ def _skin_weights(vertices, capsules: list[_Capsule], index: dict[str, int], n_j
     return np.where(wk > 0, top, 0).astype(np.int64), wk
 
 
-def _build_rig(kind, joints, capsules: list[_Capsule], spacing, blend, n_faces) -> RigSpec:
+def _build_rig(kind, joints, capsules: list[_Capsule], spacing, blend, n_faces,
+               n_vertices: int | None = None) -> RigSpec:
     """joints: [(name, parent name or None, position, bone end)] with parents listed before
     their children. Bone end: the point the joint's bone points at (its first child's position
-    unless given), which fixes the bone-aligned rest frame."""
+    unless given), which fixes the bone-aligned rest frame. n_faces / n_vertices: see
+    :func:`_capsule_surface`."""
     names = [j[0] for j in joints]
     index = {n: i for i, n in enumerate(names)}
     parents = np.array([-1 if p is None else index[p] for _, p, _, _ in joints], dtype=np.int64)
@@ -286,7 +370,7 @@ def _build_rig(kind, joints, capsules: list[_Capsule], spacing, blend, n_faces) 
     for i in range(J):
         if parents[i] >= 0:
             rest_local[i] = np.linalg.inv(world[parents[i]]) @ world[i]
-    V, F = _capsule_surface(capsules, spacing, blend, n_faces)
+    V, F = _capsule_surface(capsules, spacing, blend, n_faces, n_vertices)
     sj, sw = _skin_weights(V, capsules, index, J)
     return RigSpec(vertices=V, faces=F, parents=parents, joint_names=names, rest_local=rest_local,
                    inverse_bind=np.linalg.inv(world), skin_joints=sj, skin_weights=sw, kind=kind)
@@ -303,60 +387,121 @@ def _mirror(make):
     return [item for prefix, s in (("l_", 1.0), ("r_", -1.0)) for item in make(prefix, s)]
 
 
-@functools.lru_cache(maxsize=None)
-def _humanoid() -> RigSpec:
+# SMPL's 24 joints in SMPL's order under this module's names: the 19 joints of make_humanoid
+# (thigh = SMPL hip, shin = knee, foot = ankle, shoulder = collar, upper_arm = shoulder,
+# forearm = elbow, hand = wrist, spine = spine1, chest = spine2) plus upper_chest (spine3),
+# l_/r_toes (SMPL's foot joints, at the ball of the foot) and l_/r_fingers (SMPL's hand joints,
+# at the knuckles). Index i corresponds to md_classic.io.body_models.SMPL_JOINT_NAMES[i].
+SMPL_SIZED_JOINT_NAMES = (
+    "pelvis", "l_thigh", "r_thigh", "spine", "l_shin", "r_shin", "chest", "l_foot", "r_foot",
+    "upper_chest", "l_toes", "r_toes", "neck", "l_shoulder", "r_shoulder", "head", "l_upper_arm",
+    "r_upper_arm", "l_forearm", "r_forearm", "l_hand", "r_hand", "l_fingers", "r_fingers",
+)
+SMPL_VERTICES = 6890  # SMPL's vertex count; its closed-surface face count is 2 * 6890 - 4 = 13776
+
+
+def _humanoid_parts(smpl: bool):
+    """Joints and capsules of the humanoid: make_humanoid's 19 joints, or (``smpl``) the 24
+    joints of :data:`SMPL_SIZED_JOINT_NAMES` in that order, where the chest, hand and foot
+    capsules are split so the extra joints own the upper chest, fingers and toes."""
     a = 40.0 * _DEG  # A-pose: arms 40 degrees out from hanging straight down
     arm = np.array([np.sin(a), -np.cos(a), 0.0])
     shoulder = np.array([0.19, 1.40, -0.02])
     elbow = shoulder + 0.29 * arm + [0, 0, -0.01]
     wrist = elbow + 0.26 * arm + [0, 0, 0.01]
     hand_end = wrist + 0.17 * arm + [0, 0, 0.01]
+    knuckle = wrist + 0.08 * arm + [0, 0, 0.005]
     hip, knee, ankle, toe = (np.array(p) for p in ([0.10, 0.91, 0.0], [0.10, 0.50, 0.015],
                                                     [0.10, 0.085, -0.02], [0.10, 0.03, 0.15]))
+    ball, toe_end = np.array([0.10, 0.043, 0.08]), np.array([0.10, 0.03, 0.17])
     X = np.array([-1.0, 1.0, 1.0])  # mirror to the right side
+    # the SMPL-sized rig hangs the neck and shoulders from the upper chest
+    top = "upper_chest" if smpl else "chest"
 
     def side(prefix, s):
         m = X if s < 0 else np.ones(3)
-        return [(prefix + "shoulder", "chest", [s * 0.03, 1.40, -0.01], shoulder * m),
-                (prefix + "upper_arm", prefix + "shoulder", shoulder * m, None),
-                (prefix + "forearm", prefix + "upper_arm", elbow * m, None),
-                (prefix + "hand", prefix + "forearm", wrist * m, hand_end * m)]
+        out = [(prefix + "shoulder", top, [s * 0.03, 1.40, -0.01], shoulder * m),
+               (prefix + "upper_arm", prefix + "shoulder", shoulder * m, elbow * m),
+               (prefix + "forearm", prefix + "upper_arm", elbow * m, wrist * m),
+               (prefix + "hand", prefix + "forearm", wrist * m, hand_end * m)]
+        if smpl:
+            out.append((prefix + "fingers", prefix + "hand", knuckle * m, hand_end * m))
+        return out
 
     def leg(prefix, s):
         m = X if s < 0 else np.ones(3)
-        return [(prefix + "thigh", "pelvis", hip * m, None),
-                (prefix + "shin", prefix + "thigh", knee * m, None),
-                (prefix + "foot", prefix + "shin", ankle * m, toe * m)]
+        out = [(prefix + "thigh", "pelvis", hip * m, knee * m),
+               (prefix + "shin", prefix + "thigh", knee * m, ankle * m),
+               (prefix + "foot", prefix + "shin", ankle * m, toe * m)]
+        if smpl:
+            out.append((prefix + "toes", prefix + "foot", ball * m, toe_end * m))
+        return out
 
-    joints = ([("pelvis", None, [0.0, 0.95, 0.0], [0.0, 1.08, -0.01]),
-               ("spine", "pelvis", [0.0, 1.08, -0.01], None),
-               ("chest", "spine", [0.0, 1.24, -0.015], [0.0, 1.45, -0.01]),
-               ("neck", "chest", [0.0, 1.45, -0.01], None),
-               ("head", "neck", [0.0, 1.56, 0.0], [0.0, 1.72, 0.01])]
-              + _mirror(side) + _mirror(leg))
+    neck = [0.0, 1.45, -0.01]
+    spine = [("pelvis", None, [0.0, 0.95, 0.0], [0.0, 1.08, -0.01]),
+             ("spine", "pelvis", [0.0, 1.08, -0.01], [0.0, 1.24, -0.015])]
+    if smpl:
+        spine += [("chest", "spine", [0.0, 1.24, -0.015], [0.0, 1.33, -0.015]),
+                  ("upper_chest", "chest", [0.0, 1.33, -0.015], neck)]
+    else:
+        spine += [("chest", "spine", [0.0, 1.24, -0.015], [0.0, 1.45, -0.01])]
+    head = [("neck", top, neck, [0.0, 1.56, 0.0]),
+            ("head", "neck", [0.0, 1.56, 0.0], [0.0, 1.72, 0.01])]
+    joints = spine + head + _mirror(side) + _mirror(leg)
+    if smpl:
+        by_name = {j[0]: j for j in joints}
+        joints = [by_name[n] for n in SMPL_SIZED_JOINT_NAMES]
 
     torso = (1.45, 1.0, 1.0)  # oval cross-section, wider (x) than deep (z)
 
     def side_caps(prefix, s):
         m = X if s < 0 else np.ones(3)
-        return [_capsule(prefix + "shoulder", np.array([0.02, 1.40, -0.015]) * m, shoulder * m, 0.06, 0.055),
+        caps = [_capsule(prefix + "shoulder", np.array([0.02, 1.40, -0.015]) * m, shoulder * m, 0.06, 0.055),
                 _capsule(prefix + "upper_arm", shoulder * m, elbow * m, 0.055, 0.045),
-                _capsule(prefix + "forearm", elbow * m, wrist * m, 0.045, 0.035),
-                _capsule(prefix + "hand", wrist * m, hand_end * m, 0.038, 0.03),
-                _capsule(prefix + "thigh", hip * m, knee * m, 0.08, 0.055),
-                _capsule(prefix + "shin", knee * m, ankle * m, 0.055, 0.04),
-                _capsule(prefix + "foot", np.array([0.10, 0.05, -0.05]) * m,
-                         np.array([0.10, 0.04, 0.15]) * m, 0.045, 0.04)]
+                _capsule(prefix + "forearm", elbow * m, wrist * m, 0.045, 0.035)]
+        if smpl:
+            caps += [_capsule(prefix + "hand", wrist * m, knuckle * m, 0.038, 0.034),
+                     _capsule(prefix + "fingers", knuckle * m, hand_end * m, 0.034, 0.03)]
+        else:
+            caps += [_capsule(prefix + "hand", wrist * m, hand_end * m, 0.038, 0.03)]
+        caps += [_capsule(prefix + "thigh", hip * m, knee * m, 0.08, 0.055),
+                 _capsule(prefix + "shin", knee * m, ankle * m, 0.055, 0.04)]
+        heel, tip = np.array([0.10, 0.05, -0.05]), np.array([0.10, 0.04, 0.15])
+        if smpl:
+            mid = np.array([0.10, 0.0435, 0.08])
+            caps += [_capsule(prefix + "foot", heel * m, mid * m, 0.045, 0.04175),
+                     _capsule(prefix + "toes", mid * m, tip * m, 0.04175, 0.04)]
+        else:
+            caps += [_capsule(prefix + "foot", heel * m, tip * m, 0.045, 0.04)]
+        return caps
 
     # the torso is one chain with a continuous radius profile, so no creases between pieces
+    chest = ([_capsule("chest", [0.0, 1.15, -0.01], [0.0, 1.25, -0.0128], 0.115, 0.1178, torso),
+              _capsule("upper_chest", [0.0, 1.25, -0.0128], [0.0, 1.33, -0.015], 0.1178, 0.12, torso)]
+             if smpl else [_capsule("chest", [0.0, 1.15, -0.01], [0.0, 1.33, -0.015], 0.115, 0.12, torso)])
     capsules = ([_capsule("pelvis", [0.0, 0.83, 0.0], [0.0, 0.99, -0.005], 0.12, 0.11, torso),
-                 _capsule("spine", [0.0, 0.99, -0.005], [0.0, 1.15, -0.01], 0.11, 0.115, torso),
-                 _capsule("chest", [0.0, 1.15, -0.01], [0.0, 1.33, -0.015], 0.115, 0.12, torso),
-                 _capsule("neck", [0.0, 1.40, -0.01], [0.0, 1.55, 0.0], 0.05, 0.05),
-                 _capsule("head", [0.0, 1.60, 0.01], [0.0, 1.63, 0.01], 0.09, 0.09),
-                 _capsule("head", [0.0, 1.60, 0.08], [0.0, 1.585, 0.105], 0.022, 0.02)]  # nose
+                 _capsule("spine", [0.0, 0.99, -0.005], [0.0, 1.15, -0.01], 0.11, 0.115, torso)]
+                + chest
+                + [_capsule("neck", [0.0, 1.40, -0.01], [0.0, 1.55, 0.0], 0.05, 0.05),
+                   _capsule("head", [0.0, 1.60, 0.01], [0.0, 1.63, 0.01], 0.09, 0.09),
+                   _capsule("head", [0.0, 1.60, 0.08], [0.0, 1.585, 0.105], 0.022, 0.02)]  # nose
                 + _mirror(side_caps))
+    return joints, capsules
+
+
+@functools.lru_cache(maxsize=None)
+def _humanoid() -> RigSpec:
+    joints, capsules = _humanoid_parts(smpl=False)
     return _build_rig("humanoid", joints, capsules, spacing=0.0125, blend=0.03, n_faces=7000)
+
+
+@functools.lru_cache(maxsize=None)
+def _smpl_sized_humanoid(n_vertices: int) -> RigSpec:
+    joints, capsules = _humanoid_parts(smpl=True)
+    # marching tetrahedra at 0.0125 m give ~51k vertices; keep at least ~3x the target
+    spacing = min(0.0125, 0.0125 * float(np.sqrt(17000.0 / n_vertices)))
+    return _build_rig("humanoid", joints, capsules, spacing=spacing, blend=0.03, n_faces=None,
+                      n_vertices=n_vertices)
 
 
 @functools.lru_cache(maxsize=None)
@@ -429,6 +574,22 @@ def make_humanoid() -> RigSpec:
     vertices (deterministic; built once per process, ~2 s, then copied).
     """
     return _copy(_humanoid())
+
+
+def make_smpl_sized_humanoid(n_vertices: int = SMPL_VERTICES) -> RigSpec:
+    """:func:`make_humanoid`'s character at SMPL's size: 24 joints, 6890 vertices, 13776 faces.
+
+    Joints: :data:`SMPL_SIZED_JOINT_NAMES` (SMPL's kinematic tree and joint order; the 19 names
+    of :func:`make_humanoid` plus upper_chest, l_/r_toes and l_/r_fingers, which own the upper
+    chest, toes and fingers and which the motions leave at rest), so :func:`humanoid_motion`
+    works unchanged. The surface is the same smooth union of capsules (the chest, hand and foot
+    capsules split in two) with exactly ``n_vertices`` vertices and ``2 n_vertices - 4`` faces
+    (closed, genus 0); other sizes serve vertex-count scaling. Deterministic; built once per
+    process and size (~2 s at 6890 vertices, ~9 s at 32k), then copied.
+    """
+    if int(n_vertices) < 100:
+        raise ValueError(f"n_vertices must be at least 100, got {n_vertices}")
+    return _copy(_smpl_sized_humanoid(int(n_vertices)))
 
 
 def make_quadruped() -> RigSpec:
@@ -701,22 +862,29 @@ class RigCase:
 def make_rig_case(kind: str = "humanoid", motion: str = "walk", n_frames: int = 16,
                   feature_size: tuple[int, int] = (88, 160), n_channels: int = 64,
                   noise: float = 0.02, supersample: int = 8, seed: int = 0,
-                  azimuth_deg: float | None = None, elevation_deg: float = 10.0) -> RigCase:
+                  azimuth_deg: float | None = None, elevation_deg: float = 10.0,
+                  rig: RigSpec | None = None) -> RigCase:
     """Build a rig, pose it with a motion, and render its feature video.
 
-    kind: "humanoid" or "quadruped"; motion: see :func:`humanoid_motion` /
-    :func:`quadruped_motion`. The camera looks from the front-side (azimuth from +Z towards +X:
-    30 deg for the humanoid, 55 deg for the longer quadruped unless given; 10 deg above), fov
-    40 deg, with the rest pose filling ~60% of the image height and every frame inside the
-    image. Features: :func:`md_classic.synthetic.feature_field` over the model's rest vertices
-    (fitting frame, unit-sized like the creature's), a smooth random background, ``noise``.
+    kind: "humanoid", "smpl_sized" (:func:`make_smpl_sized_humanoid`) or "quadruped"; rig: a
+    prebuilt rig to use instead (e.g. ``make_smpl_sized_humanoid(n)``; its ``kind`` picks the
+    motion); motion: see :func:`humanoid_motion` / :func:`quadruped_motion`. The camera looks
+    from the front-side (azimuth from +Z towards +X: 30 deg for the humanoid, 55 deg for the
+    longer quadruped unless given; 10 deg above), fov 40 deg, with the rest pose filling ~60%
+    of the image height and every frame inside the image. Features:
+    :func:`md_classic.synthetic.feature_field` over the model's rest vertices (fitting frame,
+    unit-sized like the creature's), a smooth random background, ``noise``.
     """
-    if kind == "humanoid":
+    if rig is not None:
+        kind = rig.kind
+    elif kind == "humanoid":
         rig = make_humanoid()
+    elif kind == "smpl_sized":
+        rig, kind = make_smpl_sized_humanoid(), "humanoid"
     elif kind == "quadruped":
         rig = make_quadruped()
     else:
-        raise ValueError(f"unknown rig kind {kind!r} (humanoid, quadruped)")
+        raise ValueError(f"unknown rig kind {kind!r} (humanoid, smpl_sized, quadruped)")
     model = rig.to_model()
     offsets, translation = rig_motion(rig, motion, n_frames)
     params = motion_params(model, offsets, translation)
