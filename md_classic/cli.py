@@ -31,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--model", default="njf", choices=["njf", "skin", "smpl", "smal", "flame"],
                    help="animation model: njf (any mesh, default), skin (rigged .glb/.gltf), "
                         "smpl/smal/flame (official model file as --mesh)")
-    f.add_argument("--objective", default=None, choices=["reference", "correspondence"],
+    f.add_argument("--objective", default=None,
+                   choices=["reference", "correspondence", "correspondence+render"],
                    help="what to minimise (default: the best measured for the model, see README)")
     f.add_argument("--render-loss", default="cosine", choices=["cosine", "mse"],
                    help="render loss of the reference objective: cosine (features, default) or mse "
@@ -51,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--basis", type=int, default=None, help="temporal basis size (default about L/2)")
     f.add_argument("--weights", type=_weights, default=None,
                    help="override loss weights, e.g. render=5,depth=0.01,smooth=0.1,fidelity=0.01,jacobian=0.5")
+    f.add_argument("--njf-handles", type=int, default=None,
+                   help="njf: smooth handle fields spanning the Jacobians in the correspondence fit "
+                        "(default: see README; 0 = free per-face Jacobians)")
     f.add_argument("--max-vertices", type=int, default=8000, help="decimate above this (default 8000)")
     f.add_argument("--stages", type=int, default=4, help="curriculum stages (default 4)")
     f.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per frozen-face solve")
@@ -98,7 +102,7 @@ def _run_fit(args) -> int:
                  render_loss=args.render_loss,
                  reference_frame=args.reference_frame, image_size=size, weights=args.weights,
                  n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
-                 backend=args.backend, progress=not args.quiet)
+                 backend=args.backend, progress=not args.quiet, njf_handles=args.njf_handles)
     result.save(args.out, fps=args.fps, preview=not args.no_preview)
     print(f"md-classic: {len(result.vertices)} frames, loss {result.loss:.5f} "
           f"(render {result.terms.get('render', float('nan')):.5f}), mean fit error "

@@ -81,7 +81,9 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     used = np.zeros(h * w, dtype=bool)
     used[Wv.indices] = True
     support = np.flatnonzero(_dilate(used.reshape(h, w), 2).ravel())
-    Wv = Wv[:, support].tocsr()  # [n, q]
+    # float32 throughout: a float64 sparse factor would upcast (copy) the [q, h*w] score map
+    # of every frame and run the product in float64, ~10x slower (benchmarks/speed.py).
+    Wv = Wv[:, support].tocsr().astype(np.float32)  # [n, q]
     ref = unit_frames(reference_frame)[support].astype(np.float32)  # [q, A]
     a = np.asarray(Wv @ ref)  # [n, A] the vertex features (before normalisation)
     a_norm = np.maximum(np.linalg.norm(a, axis=1), EPS)
@@ -97,9 +99,8 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
         if l == reference_frame:
             uv[l], cos[l], fb[l] = uv_ref, 1.0, 0.0
             continue
-        T = unit_frames(l).astype(np.float32)  # [h*w, A]
+        T = unit_frames(l).astype(np.float32, copy=False)  # [h*w, A]
         C = ref @ T.T  # [q, h*w] pixel-to-pixel cosines
-        back = np.argmax(C, axis=0)  # best reference support pixel for every target pixel
         for s in range(0, n, chunk):
             e = min(s + chunk, n)
             S = np.asarray(Wv[s:e] @ C)  # [c, h*w] unnormalised vertex scores
@@ -116,7 +117,8 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
             uv[l, s:e, 0] = np.sum(wts * nx, axis=1) + 0.5
             uv[l, s:e, 1] = np.sum(wts * ny, axis=1) + 0.5
             cos[l, s:e] = smax / a_norm[s:e]
-            q = back[best]
+            # backward match of each matched target pixel: its best reference support pixel
+            q = np.argmax(C[:, best], axis=0)
             fb[l, s:e] = np.linalg.norm(sup_xy[q] - xy[s:e], axis=1)
     weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
     weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information

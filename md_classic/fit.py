@@ -26,6 +26,7 @@ from .reproject import reproject_reference
 
 from .models.build import MODELS
 OBJECTIVES = ("correspondence", "correspondence+render", "reference")
+DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measured, README
 
 
 @dataclass
@@ -239,7 +240,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
         smooth_options: SmoothOptions | None = None,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
-        objective: str | None = None, render_loss: str = "cosine") -> FitResult:
+        objective: str | None = None, render_loss: str = "cosine",
+        njf_handles: int | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -258,6 +260,10 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     result reports the exact reference objective.
     render_loss: ``"cosine"`` (features) or ``"mse"`` (the paper's RGB baseline: a rendered
     colour video, raw colours, mean squared error).
+    njf_handles: NJF only, correspondence objectives: fit the Jacobian field spanned by this
+    many smooth handle fields (:class:`~md_classic.models.njf_handles.HandleNJFModel`; 0 = the
+    full per-face Jacobians; default ``DEFAULT_NJF_HANDLES``). The result is a full NJF
+    parameter set either way.
     """
     t_start = time.perf_counter()
     timings = {}
@@ -269,6 +275,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         raise InputError(None, f"unknown objective {objective!r}; available: {', '.join(OBJECTIVES)}")
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
+    if njf_handles is not None and int(njf_handles) < 0:
+        raise InputError(None, f"njf_handles must be >= 0 (0 = per-face Jacobians), got {njf_handles}")
     prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
                          image_size=image_size, weights=weights, max_vertices=max_vertices,
                          backend=backend, betas=betas, render_loss=render_loss)
@@ -288,12 +296,25 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     timings["matching"] = time.perf_counter() - t
     if objective.startswith("correspondence"):
         t = time.perf_counter()
-        corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight,
+        fit_model = anim
+        handles = DEFAULT_NJF_HANDLES if njf_handles is None else int(njf_handles)
+        if model == "njf" and handles > 0 and not isometry_weight:
+            from .models.njf_handles import HandleNJFModel
+
+            fit_model = HandleNJFModel(anim, handles)
+            extra["njf_handles"] = fit_model.n_handles
+            timings["handles"] = time.perf_counter() - t
+            t = time.perf_counter()
+        corr = CorrespondenceObjective(fit_model, cam_feat, matches, weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
+        if fit_model is not anim:  # back to the full per-face NJF parameters
+            res.params = fit_model.full_params(res.params)
+            res.coeffs = fit_model.full_deviation(res.coeffs)
+            corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight)
         timings["optimisation"] = time.perf_counter() - t
-        extra = {"objective": objective, "correspondence_loss": res.fun,
-                 "correspondence_terms": res.terms}
+        extra.update({"objective": objective, "correspondence_loss": res.fun,
+                      "correspondence_terms": res.terms})
         if objective == "correspondence+render" and not res.interrupted:
             t = time.perf_counter()
             refine = RefinementObjective(ref_obj, corr)

@@ -39,9 +39,12 @@ def rigid_transform(u: np.ndarray, rot: np.ndarray, trans: np.ndarray,
     """
     u, rot, trans, center = (np.asarray(x, dtype=np.float64) for x in (u, rot, trans, center))
     R = axis_angle_to_matrix(rot)
-    c = center[:, None, :]
-    # Row-vector form of R (u_n - c) for every vertex: (u - c) R^T (batched matmul).
-    return (u - c) @ np.swapaxes(R, -1, -2) + c + TRANSLATION_SCALE * trans[:, None, :]
+    # Row-vector form u R^T + (c - R c + 0.1 t) per frame. A contiguous R^T lets numpy's
+    # stacked matmul use BLAS (a transposed view took ~4x longer), and the constant is one
+    # [L, 3] vector instead of two passes over u.
+    Rt = np.ascontiguousarray(np.swapaxes(R, -1, -2))
+    shift = center - np.einsum("lij,lj->li", R, center) + TRANSLATION_SCALE * trans
+    return u @ Rt + shift[:, None, :]
 
 
 def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, center: np.ndarray,
@@ -54,9 +57,10 @@ def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, cente
     u, rot, center, g = (np.asarray(x, dtype=np.float64) for x in (u, rot, center, g))
     R = axis_angle_to_matrix(rot)
     g_u = g @ R  # R^T g_n per vertex, in row-vector form
-    g_R = np.swapaxes(g, -1, -2) @ (u - center[:, None, :])  # sum_n g_n (u_n - c)^T
-    g_rot = axis_angle_to_matrix_vjp(rot, g_R)
     g_sum = g.sum(axis=1)
+    # sum_n g_n (u_n - c)^T = g^T u - g_sum c^T
+    g_R = np.swapaxes(g, -1, -2) @ u - g_sum[:, :, None] * center[:, None, :]
+    g_rot = axis_angle_to_matrix_vjp(rot, g_R)
     g_trans = TRANSLATION_SCALE * g_sum
     # c enters as +c and through -R c: sum_n (g_n - R^T g_n).
     g_center = g_sum - g_u.sum(axis=1)

@@ -1,0 +1,194 @@
+"""NJF with the per-face Jacobians spanned by a few smooth handle fields (the fast NJF fit).
+
+The full NJF parameters are 9 numbers per face and frame; with K temporal modes an 8000-vertex
+mesh has ~1.1M unknowns, and at that size the optimiser's own vector work (L-BFGS history dot
+products over 9 MB vectors, on this machine's memory bandwidth) and the two sparse Poisson
+solves per evaluation dominate the fit. The motion in a feature video is smooth over the
+surface, so the Jacobian field is restricted to
+
+    J_i = sum_b W_ib H_b          (W [M, n_handles] sparse, rows a partition of unity)
+
+with per-handle 3x3 Jacobians H_b. Because the Poisson stage is affine in J, the posed
+vertices become a dense product with a precomputed response matrix:
+
+    u = rest + Z (H - I)           Z [N, 3 n_handles], one multi-RHS solve at construction,
+
+so an evaluation needs no sparse solve at all. The result is an ordinary NJF parameter vector
+(``full_params``), on which the exact reference objective is evaluated and outputs are written.
+
+Handle weights: n_handles centres by farthest-point sampling; each centre's indicator diffused
+over the surface by one implicit heat step ``(M + t L) w = M e_b`` (t = squared centre spacing),
+so weights follow the mesh's connectivity, not Euclidean proximity (two touching limbs do not
+share handles); each vertex keeps its ``k`` largest weights, renormalised; a face averages its
+three vertices'.
+"""
+from __future__ import annotations
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+
+from .base import AnimationModel, ParamGroup
+from .njf import NJFModel, _factorize, rigid_transform, rigid_transform_vjp
+
+_EYE9 = np.eye(3).ravel()
+
+
+def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Indices [n] of ``n`` points of points [N, 3] by greedy farthest-point sampling."""
+    N = len(points)
+    n = min(int(n), N)
+    idx = np.empty(n, dtype=np.int64)
+    idx[0] = start
+    d = np.sum((points - points[start]) ** 2, axis=1)
+    for i in range(1, n):
+        idx[i] = int(np.argmax(d))
+        d = np.minimum(d, np.sum((points - points[idx[i]]) ** 2, axis=1))
+    return idx
+
+
+def handle_weights(vertices: np.ndarray, faces: np.ndarray, n_handles: int, k: int = 4):
+    """Face weights W [M, n] (sparse CSR, rows sum to one) of ``n`` diffused handles.
+
+    vertices [N, 3], faces [M, 3]. Returns (W, centres [n] vertex indices).
+    """
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    N = len(V)
+    centres = farthest_point_sampling(V, n_handles)
+    n = len(centres)
+    # Centre spacing ~ sqrt(surface area / n); diffuse over about that distance.
+    area = 0.5 * igl.doublearea(V, F).sum()
+    t = area / n
+    lap = -igl.cotmatrix(V, F)  # positive semi-definite
+    mass = igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)
+    solve = _factorize((mass + t * lap).tocsc())
+    rhs = np.zeros((N, n))
+    rhs[centres, np.arange(n)] = mass.diagonal()[centres]
+    w = np.asarray(solve(rhs))  # [N, n]
+    w = np.maximum(w, 0.0)
+    k = min(k, n)
+    top = np.argpartition(-w, k - 1, axis=1)[:, :k]  # [N, k]
+    vals = np.take_along_axis(w, top, axis=1)
+    vals /= np.maximum(vals.sum(axis=1, keepdims=True), 1e-300)
+    Wv = sp.csr_matrix((vals.ravel(), top.ravel(), np.arange(0, N * k + 1, k)), shape=(N, n))
+    # Face weights: mean of the three vertices' rows (still a partition of unity).
+    pick = sp.csr_matrix((np.full(3 * len(F), 1.0 / 3.0), F.ravel(), np.arange(0, 3 * len(F) + 1, 3)),
+                         shape=(len(F), N))
+    W = (pick @ Wv).tocsr()
+    W.eliminate_zeros()
+    return W, centres
+
+
+class HandleNJFModel(AnimationModel):
+    """NJF restricted to handle Jacobian fields (see the module docstring).
+
+    njf: the full :class:`~md_classic.models.njf.NJFModel` (same rest mesh); n_handles: number
+    of handles; k: handles per vertex.
+
+    Per-frame parameters (P = 9 n_handles + 9): [handle Jacobians (row-major 3x3 each), rotation,
+    translation, centre], ``p_init`` = identity and zeros; the groups carry the same names as
+    NJF's, so the reference regularisers apply to the handle Jacobians.
+
+    Attributes: ``W`` [M, n] face weights; ``Z`` [N, 3n] Poisson response (column 3b + d: the
+    re-centred vertices of the field ``W[:, b]`` in gradient direction d); ``centres`` [n].
+    """
+
+    name = "njf_handles"
+    jacobian_group = "jacobians"
+
+    def __init__(self, njf: NJFModel, n_handles: int = 128, k: int = 4):
+        self.njf = njf
+        self.rest_vertices = njf.rest_vertices
+        self.faces = njf.faces
+        self.W, self.centres = handle_weights(njf.rest_vertices, njf.faces, n_handles, k)
+        n = self.W.shape[1]
+        M = self.faces.shape[0]
+        self.n_handles = n
+        # Field of handle b in gradient direction d: rows 3i + d (NJF's face-major layout),
+        # column 3b + d, value W[i, b].
+        coo = self.W.tocoo()
+        field = sp.csr_matrix((np.tile(coo.data, 3),
+                               (np.concatenate([3 * coo.row + d for d in range(3)]),
+                                np.concatenate([3 * coo.col + d for d in range(3)]))),
+                              shape=(3 * M, 3 * n))
+        Z = njf._solve(np.asarray((njf._GtA @ field).todense()))  # [N, 3n]
+        Z -= Z.mean(axis=0)
+        self.Z = np.ascontiguousarray(Z)
+        self._cache = None  # (H, deformed vertices) of the last forward pass
+        n_jac = 9 * n
+        self.groups = [
+            ParamGroup("jacobians", 0, n_jac, fidelity=False),
+            ParamGroup("rotation", n_jac, n_jac + 3),
+            ParamGroup("translation", n_jac + 3, n_jac + 6),
+            ParamGroup("center", n_jac + 6, n_jac + 9),
+        ]
+        self.p_init = np.concatenate([np.tile(_EYE9, n), np.zeros(9)])
+
+    def _split(self, params: np.ndarray):
+        p = np.asarray(params, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != self.n_params:
+            raise ValueError(f"expected params [L, {self.n_params}], got {p.shape}")
+        n_jac = 9 * self.n_handles
+        H = p[:, :n_jac].reshape(p.shape[0], self.n_handles, 3, 3)
+        return H, p[:, n_jac:n_jac + 3], p[:, n_jac + 3:n_jac + 6], p[:, n_jac + 6:n_jac + 9]
+
+    def _deviation_matrix(self, H: np.ndarray) -> np.ndarray:
+        """H [L, n, 3, 3] -> D [3n, 3L] with D[3b + d, 3l + k] = H[l, b, k, d] - I[k, d]."""
+        L = H.shape[0]
+        D = H - np.eye(3)
+        return D.transpose(1, 3, 0, 2).reshape(3 * self.n_handles, 3 * L)
+
+    def deformed(self, H: np.ndarray) -> np.ndarray:
+        """Handle Jacobians H [L, n, 3, 3] -> Poisson vertices [L, N, 3] (before the rigid part)."""
+        L, N = H.shape[0], self.rest_vertices.shape[0]
+        u = self.Z @ self._deviation_matrix(H)  # [N, 3L]
+        return u.reshape(N, L, 3).transpose(1, 0, 2) + self.rest_vertices
+
+    def deformed_vjp(self, g: np.ndarray) -> np.ndarray:
+        """dLoss/du [L, N, 3] -> dLoss/dH [L, n, 3, 3] (the map is affine in H)."""
+        L, N = g.shape[0], g.shape[1]
+        gD = self.Z.T @ np.ascontiguousarray(g.transpose(1, 0, 2).reshape(N, 3 * L))  # [3n, 3L]
+        return gD.reshape(self.n_handles, 3, L, 3).transpose(2, 0, 3, 1)
+
+    def _deformed_cached(self, H: np.ndarray) -> np.ndarray:
+        # vertices(p) is followed by vertices_vjp(p, g) at the same p: reuse the product.
+        if self._cache is not None and np.array_equal(self._cache[0], H):
+            return self._cache[1]
+        u = self.deformed(H)
+        self._cache = (H.copy(), u)
+        return u
+
+    def vertices(self, params: np.ndarray) -> np.ndarray:
+        """params [L, P] -> posed vertices [L, N, 3]."""
+        H, rot, trans, center = self._split(params)
+        return rigid_transform(self._deformed_cached(H), rot, trans, center)
+
+    def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
+        """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
+        H, rot, trans, center = self._split(params)
+        u = self._deformed_cached(H)
+        g_u, g_rot, g_trans, g_center = rigid_transform_vjp(u, rot, trans, center, g_vertices)
+        L, n_jac = H.shape[0], 9 * self.n_handles
+        out = np.empty((L, self.n_params))
+        out[:, :n_jac] = self.deformed_vjp(g_u).reshape(L, n_jac)
+        out[:, n_jac:n_jac + 3] = g_rot
+        out[:, n_jac + 3:n_jac + 6] = g_trans
+        out[:, n_jac + 6:] = g_center
+        return out
+
+    # -- to the full NJF parameters ---------------------------------------------------------
+
+    def full_params(self, params: np.ndarray) -> np.ndarray:
+        """params [L, P] -> the equivalent full NJF parameters [L, 9M + 9] (J = W H per face)."""
+        H, rot, trans, center = self._split(params)
+        L, n = H.shape[0], self.n_handles
+        J = self.W @ H.reshape(L, n, 9).transpose(1, 0, 2).reshape(n, 9 * L)  # [M, 9L]
+        M = J.shape[0]
+        J = J.reshape(M, L, 9).transpose(1, 0, 2).reshape(L, 9 * M)
+        return np.concatenate([J, rot, trans, center], axis=1)
+
+    def full_deviation(self, coeffs: np.ndarray) -> np.ndarray:
+        """Basis coefficients [K, P] (offsets from p_init) -> the full model's [K, 9M + 9]."""
+        full = self.full_params(np.asarray(coeffs, np.float64) + self.p_init)
+        return full - self.njf.p_init
