@@ -74,9 +74,11 @@ class CastSet(dict):
 def unit_features(frame: np.ndarray, dtype=np.float32) -> np.ndarray:
     """[A, h, w] feature frame -> [h*w, A] unit-length pixel vectors (zeros stay zero)."""
     A = frame.shape[0]
-    x = np.asarray(frame, dtype=dtype).reshape(A, -1).T
-    n = np.linalg.norm(x, axis=1, keepdims=True)
-    return x / np.maximum(n, EPS)
+    x = np.asarray(frame, dtype=dtype).reshape(A, -1)
+    # Norms over the contiguous [A, h*w] layout (a norm along the strided axis of the
+    # transposed view was ~4x slower); the result is returned as a transposed view.
+    n = np.sqrt(np.einsum("ap,ap->p", x, x, dtype=np.float64)).astype(dtype)
+    return (x / np.maximum(n, EPS)).T
 
 
 def regularizers(model: AnimationModel, P: np.ndarray, V: np.ndarray, camera: Camera,
@@ -142,6 +144,7 @@ class ReferenceObjective:
         self.gram = face_gram(reference.vertex_features, self.faces[self.render_faces])
         bg = reference.background.reshape(-1, self.n_channels).astype(np.float64)
         bg_unit = bg / np.maximum(np.linalg.norm(bg, axis=1, keepdims=True), EPS)
+        bg_unit_t = np.ascontiguousarray(bg_unit.T)  # [A, h*w], the features' own layout
         # Per-pixel background distance (1 - cos, or the squared error for "mse") per frame,
         # one pass over the features.
         self.background_distance = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
@@ -149,10 +152,13 @@ class ReferenceObjective:
         if render_loss == "mse":
             self.target_sq = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
         for l in range(self.n_frames):
-            # float64: these constants sum over every pixel; float32 rounding shows at 1e-6
+            # float64 accumulation: these constants sum over every pixel; float32 rounding
+            # shows at 1e-6. einsum casts in blocks, so no float64 copy of the frame is made.
             if render_loss == "cosine":
-                t = unit_features(features[l], np.float64)
-                self.background_distance[l] = 1.0 - np.einsum("pa,pa->p", bg_unit, t)
+                x = np.asarray(features[l]).reshape(self.n_channels, -1)
+                dots = np.einsum("ap,ap->p", x, bg_unit_t, dtype=np.float64)
+                norms = np.sqrt(np.einsum("ap,ap->p", x, x, dtype=np.float64))
+                self.background_distance[l] = 1.0 - dots / np.maximum(norms, EPS)
             else:
                 t = np.asarray(features[l], np.float64).reshape(self.n_channels, -1).T
                 self.target_sq[l] = np.einsum("pa,pa->p", t, t)

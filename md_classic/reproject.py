@@ -117,9 +117,12 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
     ch = np.asarray(Uh.sum(axis=0)).ravel() / H  # [h]
     cw = np.asarray(Uw.sum(axis=0)).ravel() / W  # [w]
     mean = float(ch @ ref.sum(axis=2) @ cw / A)
-    # Without filling: (Dh Uh) ref (Dw Uw)^T per channel.
-    Ph, Pw = (Dh @ Uh).toarray(), (Dw @ Uw).toarray()  # [h, h], [w, w]
-    out = (Pw @ np.tensordot(Ph, ref, axes=(1, 0))).reshape(h * w, A)
+    # Without filling: (Dh Uh) ref (Dw Uw)^T per channel. Both products are banded (a few
+    # taps per row), so they are applied as sparse matrices along each axis.
+    Ph, Pw = (Dh @ Uh).tocsr(), (Dw @ Uw).tocsr()  # [h, h], [w, w]
+    rows = np.asarray(Ph @ ref.reshape(h, w * A)).reshape(h, w, A)
+    cols = Pw @ np.ascontiguousarray(rows.transpose(1, 0, 2)).reshape(w, h * A)
+    out = np.ascontiguousarray(np.asarray(cols).reshape(w, h, A).transpose(1, 0, 2)).reshape(h * w, A)
     ys, xs = np.nonzero(footprint)
     if len(ys):
         up_h, up_w = _taps(Uh), _taps(Uw)          # footprint pixel -> its upsampling taps

@@ -7,7 +7,8 @@ from md_classic.models.lbs import (LBSModel, forward_kinematics, forward_kinemat
                                    linear_blend_skinning, linear_blend_skinning_vjp,
                                    matrix_to_axis_angle, matrix_to_quaternion, polar_decomposition,
                                    pose_blend, pose_blend_vjp, quaternion_to_matrix,
-                                   skin_weight_matrix, skinning_transforms,
+                                   skin_weight_matrix, skin_with_matrix, skin_with_matrix_vjp,
+                                   skinning_matrix, skinning_transforms,
                                    skinning_transforms_vjp, smpl_pose_features,
                                    smpl_pose_features_vjp, tree_levels, unit_frame)
 from md_classic.rotation import axis_angle_to_matrix
@@ -236,6 +237,24 @@ def test_model_offset_convention_and_translation():
     np.testing.assert_allclose(world[..., :3, 3], m.joints(p), atol=1e-12)
     # Group layout: body_pose holds joints 0, 1, 3.. in order; global_orient the root.
     assert np.allclose(p[:, :3], o[:, 0]) and np.allclose(p[:, 3 * (J - 1):3 * J], o[:, 2])
+
+
+def test_skinning_matrix_path_equals_blended_transforms():
+    # the fast path (one sparse product through skinning_matrix) and the simple path
+    # (blend the transforms per vertex, then apply) give the same vertices and gradients
+    rng = np.random.default_rng(8)
+    N, L = 35, 3
+    v = rng.standard_normal((N, 3))
+    W = skin_weight_matrix(rng.integers(0, J, size=(N, 4)), rng.random((N, 4)), J)
+    G = rng.standard_normal((L, J, 3, 4))
+    S = skinning_matrix(v, W)
+    assert S.shape == (N, 4 * J)
+    np.testing.assert_allclose(skin_with_matrix(S, G), linear_blend_skinning(v, W, G), atol=1e-12)
+    g = rng.standard_normal((L, N, 3))
+    _, g_G = linear_blend_skinning_vjp(v, W, G, g, vertices_grad=False)
+    np.testing.assert_allclose(skin_with_matrix_vjp(S.T.tocsr(), g), g_G, atol=1e-12)
+    err = check_vjp(lambda G_: skin_with_matrix(S, G_), lambda G_, g_: skin_with_matrix_vjp(S.T.tocsr(), g_), [G])
+    assert err < TOL
 
 
 @pytest.mark.parametrize("posedirs", [False, True])

@@ -310,6 +310,40 @@ def linear_blend_skinning_vjp(vertices: np.ndarray, weights, transforms: np.ndar
     return g_v, g_G
 
 
+def skinning_matrix(vertices: np.ndarray, weights) -> sp.csr_matrix:
+    """The skinning of fixed bind vertices as one sparse matrix [N, 4J].
+
+    Entry (n, 4j + b) = w_nj [v_n; 1]_b, so x[l, n, a] = sum_{j, b} S[n, 4j + b] G[l, j, a, b]:
+    :func:`skin_with_matrix` is then a single sparse product per evaluation, with no
+    [L, N, 3, 4] blended-transform intermediate (used when the bind vertices do not depend on
+    the parameters, i.e. without blend shapes). vertices [N, 3]; weights [N, J].
+    """
+    W = _weights(weights).tocoo()
+    vh = np.concatenate([np.asarray(vertices, np.float64), np.ones((len(vertices), 1))], axis=1)
+    rows = np.repeat(W.row, 4)
+    cols = (4 * W.col[:, None] + np.arange(4)[None, :]).ravel()
+    vals = (W.data[:, None] * vh[W.row]).ravel()
+    return sp.csr_matrix((vals, (rows, cols)), shape=(W.shape[0], 4 * W.shape[1]))
+
+
+def skin_with_matrix(S: sp.csr_matrix, transforms: np.ndarray) -> np.ndarray:
+    """:func:`linear_blend_skinning` through :func:`skinning_matrix`: S [N, 4J],
+    transforms [L, J, 3, 4] -> [L, N, 3]."""
+    G = np.asarray(transforms, dtype=np.float64)
+    L, J = G.shape[:2]
+    flat = np.ascontiguousarray(G.transpose(1, 3, 0, 2)).reshape(4 * J, 3 * L)
+    return np.asarray(S @ flat).reshape(-1, L, 3).transpose(1, 0, 2)
+
+
+def skin_with_matrix_vjp(S_T: sp.csr_matrix, g: np.ndarray) -> np.ndarray:
+    """VJP of :func:`skin_with_matrix` w.r.t. the transforms: S_T = S^T [4J, N] (CSR),
+    g [L, N, 3] -> [L, J, 3, 4]."""
+    g = np.asarray(g, dtype=np.float64)
+    L, N = g.shape[:2]
+    out = np.asarray(S_T @ np.ascontiguousarray(g.transpose(1, 0, 2)).reshape(N, 3 * L))
+    return out.reshape(-1, 4, L, 3).transpose(2, 0, 3, 1)
+
+
 # ----------------------------------------------------------------------------- blend shapes
 
 def smpl_pose_features(local_rotations: np.ndarray, root: int = 0) -> np.ndarray:
@@ -532,13 +566,23 @@ class LBSModel(AnimationModel):
     def vertices(self, params: np.ndarray) -> np.ndarray:
         """params [L, P] -> vertices [L, N, 3] in the fitting frame."""
         f = self._forward(params)
-        x = linear_blend_skinning(f["v"], self.weights, f["G"])
+        if self._vertex_grad_needed:
+            x = linear_blend_skinning(f["v"], self.weights, f["G"])
+        else:
+            x = skin_with_matrix(self._skin_matrix()[0], f["G"])
         return self.scale * x + self.offset + TRANSLATION_SCALE * f["tr"][:, None, :]
 
     @property
     def _vertex_grad_needed(self) -> bool:
         # the bind-space vertices depend on the parameters only through blend shapes
         return self.posedirs is not None
+
+    def _skin_matrix(self):
+        """(S [N, 4J], S^T) of the fixed bind vertices (:func:`skinning_matrix`), built once."""
+        if getattr(self, "_skin_cache", None) is None:
+            S = skinning_matrix(self.bind_vertices, self.weights)
+            self._skin_cache = (S, S.T.tocsr())
+        return self._skin_cache
 
     def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
         """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
@@ -549,8 +593,11 @@ class LBSModel(AnimationModel):
         f = self._forward(params)
         g = np.asarray(g_vertices, dtype=np.float64)
         g_tr = TRANSLATION_SCALE * g.sum(axis=1)
-        g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g,
-                                             vertices_grad=self._vertex_grad_needed)
+        if self._vertex_grad_needed:
+            g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g,
+                                                 vertices_grad=True)
+        else:
+            g_v, g_G = None, skin_with_matrix_vjp(self._skin_matrix()[1], self.scale * g)
         g_Rw, g_tw = skinning_transforms_vjp(f["Rw"], f["tw"], self.inverse_bind, g_G)
         g_lin, _ = forward_kinematics_vjp(f["lin"], f["t_loc"], self.parents, g_Rw, g_tw,
                                           self.root_parent)
