@@ -117,37 +117,38 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
     ch = np.asarray(Uh.sum(axis=0)).ravel() / H  # [h]
     cw = np.asarray(Uw.sum(axis=0)).ravel() / W  # [w]
     mean = float(ch @ ref.sum(axis=2) @ cw / A)
-    # Without filling: (Dh Uh) ref (Dw Uw)^T per channel. Both products are banded (a few
-    # taps per row), so they are applied as sparse matrices along each axis.
-    Ph, Pw = (Dh @ Uh).tocsr(), (Dw @ Uw).tocsr()  # [h, h], [w, w]
-    rows = np.asarray(Ph @ ref.reshape(h, w * A)).reshape(h, w, A)
-    cols = Pw @ np.ascontiguousarray(rows.transpose(1, 0, 2)).reshape(w, h * A)
-    out = np.ascontiguousarray(np.asarray(cols).reshape(w, h, A).transpose(1, 0, 2)).reshape(h * w, A)
+    # Without filling: (Dh Uh) ref (Dw Uw)^T per channel, as two plain BLAS products
+    # (rows along h on the [h, w*A] view, then Pw broadcast over the h slices).
+    Ph, Pw = (Dh @ Uh).toarray(), (Dw @ Uw).toarray()  # [h, h], [w, w]
+    out = np.matmul(Pw, (Ph @ ref.reshape(h, w * A)).reshape(h, w, A)).reshape(h * w, A)
     ys, xs = np.nonzero(footprint)
     if len(ys):
-        up_h, up_w = _taps(Uh), _taps(Uw)          # footprint pixel -> its upsampling taps
-        dn_h, dn_w = _taps(Dh.T.tocsr()), _taps(Dw.T.tocsr())  # video pixel -> output taps
-        chunk = 16384
-        for s in range(0, len(ys), chunk):
-            y, x = ys[s:s + chunk], xs[s:s + chunk]
-            n = len(y)
-            up = np.zeros((n, A))
-            for jh, wh in up_h:
-                for jw, ww in up_w:
-                    up += (wh[y] * ww[x])[:, None] * ref[jh[y], jw[x]]
-            # Filling replaces the upsampled value by the mean: subtract the difference's
-            # contribution to every output pixel the footprint pixel is averaged into.
-            rows, cols, vals = [], [], []
-            for ih, vh in dn_h:
-                for iw, vw in dn_w:
-                    v = vh[y] * vw[x]
-                    keep = v != 0
-                    rows.append((ih[y] * w + iw[x])[keep])
-                    cols.append(np.flatnonzero(keep))
-                    vals.append(v[keep])
-            S = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                              shape=(h * w, n))
-            out -= S @ (up - mean)
+        # Filling replaces the upsampled value on each footprint pixel by the mean, so
+        # subtract Dn (Up ref - mean) restricted to the footprint. Up (footprint pixel <- its
+        # reference taps) and Dn (output pixel <- footprint pixels) are sparse; their
+        # product [h*w, h*w] is applied once, with no [footprint, A] intermediate.
+        n = len(ys)
+        rows, cols, vals = [], [], []
+        for jh, wh in _taps(Uh):
+            for jw, ww in _taps(Uw):
+                v = wh[ys] * ww[xs]
+                keep = v != 0
+                rows.append(np.flatnonzero(keep))
+                cols.append((jh[ys] * w + jw[xs])[keep])
+                vals.append(v[keep])
+        Up = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(n, h * w))
+        rows, cols, vals = [], [], []
+        for ih, vh in _taps(Dh.T.tocsr()):
+            for iw, vw in _taps(Dw.T.tocsr()):
+                v = vh[ys] * vw[xs]
+                keep = v != 0
+                rows.append((ih[ys] * w + iw[xs])[keep])
+                cols.append(np.flatnonzero(keep))
+                vals.append(v[keep])
+        Dn = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                           shape=(h * w, n))
+        out -= (Dn @ Up) @ ref.reshape(h * w, A) - mean * np.asarray(Dn.sum(axis=1))
     return out.reshape(h, w, A).astype(np.float32)
 
 
