@@ -118,6 +118,31 @@ def case_creature_bend(noise, fs=(88, 160), channels=64, L=16):
             "gt_vertices": c.gt_frames, "gt_joints": None, "faces": c.faces}
 
 
+def case_tube_bend(noise, fs=(88, 160), channels=64, L=16):
+    """A procedural tube (capped cylinder, 4.1k vertices) bending sideways and towards the
+    camera, more with height, and twisting a little: a non-rigid NJF case with no rig."""
+    import trimesh
+
+    m = trimesh.creation.capsule(height=1.6, radius=0.22, count=(64, 64))
+    V0 = np.asarray(m.vertices) @ np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]).T  # axis along +y
+    V0[:, 1] -= V0[:, 1].min()
+    F = np.asarray(m.faces)
+    y = V0[:, 1] / V0[:, 1].max()
+    frames = []
+    for a in 0.6 * np.sin(np.linspace(0, np.pi, L)):
+        t, tw = a * y, 0.5 * a * y  # bend angle and twist grow along the tube
+        xr = V0[:, 0] * np.cos(tw) - V0[:, 2] * np.sin(tw)
+        zr = V0[:, 0] * np.sin(tw) + V0[:, 2] * np.cos(tw)
+        r = V0[:, 1]
+        frames.append(np.stack([xr * np.cos(t) - r * np.sin(t), xr * np.sin(t) + r * np.cos(t),
+                                zr + 0.3 * a * r], 1))
+    frames = np.stack(frames)
+    cam = _camera_at((V0.min(0) + V0.max(0)) / 2, 4.0, (fs[0] * 8, fs[1] * 8))
+    return {"mesh": (V0, F), "model": "njf", "camera": cam,
+            "features": _video(frames, F, V0, cam, fs, channels, noise),
+            "gt_vertices": frames, "gt_joints": None, "faces": F}
+
+
 def case_bunny_bend(noise, fs=(88, 160), channels=64, L=16):
     from md_classic.camera import load_camera
     from md_classic.io.mesh import load_mesh, normalize_like_reference
@@ -160,6 +185,7 @@ CASES = {
     "humanoid_wave": case_rig("humanoid", "wave"),
     "quadruped_walk": case_rig("quadruped", "walk"),
     "creature_bend": case_creature_bend,
+    "tube_bend": case_tube_bend,
     "bunny_bend": case_bunny_bend,
 }
 
@@ -178,11 +204,12 @@ def evaluate(case, vertices, joints):
     return out
 
 
-def run_md(case, objective, rgb=None):
+def run_md(case, objective, rgb=None, **kw):
     from md_classic.fit import fit
 
     t = time.perf_counter()
-    kw = {} if rgb is None else {"render_loss": "mse"}
+    if rgb is not None:
+        kw["render_loss"] = "mse"
     r = fit(case["mesh"], case["camera"], case["features"] if rgb is None else rgb, model=case["model"],
             objective=objective, image_size=case.get("image_size"), progress=False, **kw)
     dt = time.perf_counter() - t
@@ -201,7 +228,8 @@ def run_torch(case, iters, threads=None):
 
 # (row, README column): the table's column order
 TABLE_ROWS = (("torch_published", "published optimiser (torch)"), ("md_reference", "reference objective"),
-              ("rgb_mse", "RGB (MSE)"), ("md_default", "default (correspondence)"))
+              ("rgb_mse", "RGB (MSE)"), ("md_per_face", "correspondence, per-face NJF"),
+              ("md_default", "default (correspondence)"), ("md_match_pca", "default, PCA matching"))
 
 
 def markdown_table(results) -> str:
@@ -245,6 +273,9 @@ def main(argv=None):
     ap.add_argument("--torch-iters", type=int, default=1001, help="published optimiser iterations (default 1001)")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch threads (default 1: fastest on a shared 2-core machine, as vs_torch.py)")
+    ap.add_argument("--channels", type=int, default=64, help="feature channels of the cases (default 64)")
+    ap.add_argument("--match-channels", type=int, default=None,
+                    help="also run the default fit with this channel compression of the matching (row md_match_pca)")
     ap.add_argument("--quick", action="store_true",
                     help="smaller cases (8 frames, 44x80 features, 32 channels): a smoke run, not the README's numbers")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/pose_fitting.json, "
@@ -265,7 +296,7 @@ def main(argv=None):
     results = []
     for name in args.cases.split(","):
         for noise in (float(x) for x in args.noise.split(",")):
-            case = CASES[name](noise, **QUICK) if args.quick else CASES[name](noise)
+            case = CASES[name](noise, **QUICK) if args.quick else CASES[name](noise, channels=args.channels)
             if case is None:
                 print(f"{name}: skipped (data or module not available)", flush=True)
                 continue
@@ -278,8 +309,12 @@ def main(argv=None):
             rows["md_reference"] = run_md(case, "reference")
             if not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video, same driver
                 rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
+            if case["model"] == "njf":  # the correspondence stage with free per-face Jacobians
+                rows["md_per_face"] = run_md(case, "correspondence", njf_handles=0)
             rows["md_correspondence"] = run_md(case, "correspondence")
             rows["md_default"] = rows["md_correspondence"]  # the default objective
+            if args.match_channels:
+                rows["md_match_pca"] = run_md(case, "correspondence", match_channels=args.match_channels)
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"
             base = rows["static"][key]
             for rname, m in rows.items():

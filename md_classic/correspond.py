@@ -65,12 +65,19 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
 
 def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
                    unit_frames, reference_frame: int, *, fb_threshold: float = 1.5,
-                   temperature: float = 0.02, chunk: int = 2048) -> Matches:
+                   temperature: float = 0.02, chunk: int = 2048,
+                   channels: int | None = None, scores: str = "auto") -> Matches:
     """Match the reference-visible vertices into every frame.
 
     vertices: [N, 3] mesh in the reference pose; visible: [N] bool (reference visibility);
     camera: the camera at feature resolution (h, w); unit_frames: callable ``l -> [h*w, A]``
     unit-length target features of frame l; reference_frame: index of the reference frame.
+    channels: optional channel compression: match in the span of the reference footprint's
+    top ``channels`` principal directions (features projected and re-normalised there). The
+    score map costs ``channels / A`` of the exact search; off (None) by default, its effect on
+    fit errors is measured in ``benchmarks/pose_fitting.py --match-channels``.
+    scores: how the exact score maps are computed: ``"pixels"`` (through the pixel-to-pixel
+    map), ``"direct"`` (vertex features times targets) or ``"auto"`` (the cheaper one).
     """
     h, w = camera.image_size
     idx = np.flatnonzero(visible)
@@ -85,6 +92,18 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     # of every frame and run the product in float64, ~10x slower (benchmarks/speed.py).
     Wv = Wv[:, support].tocsr().astype(np.float32)  # [n, q]
     ref = unit_frames(reference_frame)[support].astype(np.float32)  # [q, A]
+    project_channels = None
+    if channels is not None and 0 < channels < ref.shape[1]:
+        # Principal directions of the reference support's (unit) features: [A, channels].
+        r64 = ref.astype(np.float64)
+        _, vecs = np.linalg.eigh(r64.T @ r64)  # ascending eigenvalues
+        basis = np.ascontiguousarray(vecs[:, ::-1][:, :channels]).astype(np.float32)
+
+        def project_channels(x):
+            y = x @ basis
+            return y / np.maximum(np.linalg.norm(y, axis=1, keepdims=True), EPS)
+
+        ref = project_channels(ref)
     a = np.asarray(Wv @ ref)  # [n, A] the vertex features (before normalisation)
     a_norm = np.maximum(np.linalg.norm(a, axis=1), EPS)
     sup_xy = np.stack([support % w, support // w], axis=1).astype(np.float64)
@@ -95,15 +114,27 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     fb = np.zeros((L, n))
     gy, gx = np.mgrid[-1:2, -1:2]
     offsets = np.stack([gx.ravel(), gy.ravel()], 1)  # [9, 2]
+    # Two exact ways to the vertex scores S = Wv (ref T^T): through the pixel-to-pixel map
+    # C = ref T^T [q, h*w] (q A h w multiply-adds, then a sparse product with ~4 taps per row),
+    # or directly as a T^T with a = Wv ref (n A h w). The first wins when the footprint has
+    # fewer pixels than vertices at high channel counts; the second at few channels, where the
+    # sparse product dominates (about 8 multiply-add equivalents per tap, measured).
+    A_eff = ref.shape[1]
+    if scores not in ("auto", "pixels", "direct"):
+        raise ValueError(f"scores must be 'auto', 'pixels' or 'direct', got {scores!r}")
+    direct = (n - len(support)) * A_eff < 32 * n if scores == "auto" else scores == "direct"
     for l in range(L):
         if l == reference_frame:
             uv[l], cos[l], fb[l] = uv_ref, 1.0, 0.0
             continue
         T = unit_frames(l).astype(np.float32, copy=False)  # [h*w, A]
-        C = ref @ T.T  # [q, h*w] pixel-to-pixel cosines
+        if project_channels is not None:
+            T = project_channels(T)
+        C = None if direct else ref @ T.T  # [q, h*w] pixel-to-pixel cosines
         for s in range(0, n, chunk):
             e = min(s + chunk, n)
-            S = np.asarray(Wv[s:e] @ C)  # [c, h*w] unnormalised vertex scores
+            # [c, h*w] unnormalised vertex scores
+            S = a[s:e] @ T.T if direct else np.asarray(Wv[s:e] @ C)
             best = np.argmax(S, axis=1)
             bx, by = best % w, best // w
             rows = np.arange(e - s)
@@ -118,7 +149,7 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
             uv[l, s:e, 1] = np.sum(wts * ny, axis=1) + 0.5
             cos[l, s:e] = smax / a_norm[s:e]
             # backward match of each matched target pixel: its best reference support pixel
-            q = np.argmax(C[:, best], axis=0)
+            q = np.argmax(ref @ T[best].T if direct else C[:, best], axis=0)
             fb[l, s:e] = np.linalg.norm(sup_xy[q] - xy[s:e], axis=1)
     weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
     weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information

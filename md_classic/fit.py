@@ -241,7 +241,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         smooth_options: SmoothOptions | None = None,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
-        njf_handles: int | None = None) -> FitResult:
+        njf_handles: int | None = None, match_channels: int | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -264,6 +264,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     many smooth handle fields (:class:`~md_classic.models.njf_handles.HandleNJFModel`; 0 = the
     full per-face Jacobians; default ``DEFAULT_NJF_HANDLES``). The result is a full NJF
     parameter set either way.
+    match_channels: optional channel compression of the matching search (PCA of the
+    reference footprint's features; off by default, see README for its measured effect).
     """
     t_start = time.perf_counter()
     timings = {}
@@ -292,7 +294,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     t = time.perf_counter()
     # Matches serve the correspondence fit and, for every fit, the quality signal.
     matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
-                             reference_frame)
+                             reference_frame, channels=match_channels)
     timings["matching"] = time.perf_counter() - t
     if objective.startswith("correspondence"):
         t = time.perf_counter()

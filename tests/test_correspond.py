@@ -1,0 +1,95 @@
+"""Semantic matching and the robust reprojection loss."""
+import numpy as np
+import pytest
+
+from md_classic.camera import project
+from md_classic.correspond import (UnitFrames, geman_mcclure, huber, l2, match_vertices,
+                                   reprojection_loss, reprojection_loss_vjp)
+from md_classic.reproject import reproject_reference
+from md_classic.objective import unit_features
+from md_classic.synthetic import make_case
+from md_classic.testing import check_vjp
+
+
+@pytest.fixture(scope="module")
+def case():
+    return make_case(n_frames=5, feature_size=(44, 80), n_channels=32, noise=0.0, amplitude=1.2)
+
+
+def _setup(case, features=None):
+    feats = case.features if features is None else features
+    L, A, h, w = feats.shape
+    ref = reproject_reference(case.vertices, case.faces, unit_features(feats[0]).reshape(h, w, A), case.camera)
+    return ref.visible_vertices, case.camera.scaled((h, w)), UnitFrames(feats)
+
+
+def test_matches_follow_the_true_motion(case):
+    vis, cam, frames = _setup(case)
+    m = match_vertices(case.vertices, vis, cam, frames, 0)
+    assert m.uv.shape == (5, int(vis.sum()), 2)
+    for l in (2, 4):
+        true_uv, _ = project(case.gt_frames[l][m.vertices], cam)
+        kept = m.weight[l] > 0
+        assert kept.mean() > 0.5
+        err = np.linalg.norm(m.uv[l][kept] - true_uv[kept], axis=1)
+        assert np.median(err) < 0.5  # feature pixels
+    assert np.all(m.weight[0] == 0)  # the pinned reference frame carries no information
+
+
+def test_both_exact_score_paths_agree(case):
+    vis, cam, frames = _setup(case)
+    a = match_vertices(case.vertices, vis, cam, frames, 0, scores="pixels")
+    b = match_vertices(case.vertices, vis, cam, frames, 0, scores="direct")
+    same = np.all(np.abs(a.uv - b.uv) < 1e-3, axis=-1)
+    assert same.mean() > 0.999  # float32 near-ties may flip a rare argmax
+    np.testing.assert_allclose(a.cos[same], b.cos[same], atol=1e-5)
+
+
+def test_channel_compression_is_exact_on_low_rank_features(case):
+    # Features living in an 8-dimensional subspace of 32 channels: matching in the span of
+    # the top 8 principal directions must reproduce the exact search.
+    rng = np.random.default_rng(0)
+    L, A, h, w = case.features.shape
+    Q, _ = np.linalg.qr(rng.standard_normal((A, 8)))
+    low = np.einsum("ak,lkp->lap", Q @ Q.T, case.features.reshape(L, A, -1)).reshape(L, A, h, w)
+    vis, cam, frames = _setup(case, low.astype(np.float32))
+    exact = match_vertices(case.vertices, vis, cam, frames, 0)
+    pca = match_vertices(case.vertices, vis, cam, frames, 0, channels=8)
+    same = np.all(np.abs(exact.uv - pca.uv) < 1e-3, axis=-1)
+    assert same.mean() > 0.995
+    # and a genuine compression of full-rank features changes the matches
+    vis, cam, frames = _setup(case)
+    rough = match_vertices(case.vertices, vis, cam, frames, 0, channels=2)
+    full = match_vertices(case.vertices, vis, cam, frames, 0)
+    assert np.mean(np.all(np.abs(rough.uv - full.uv) < 1e-3, axis=-1)) < 0.9
+
+
+def test_a_frame_of_noise_gets_low_match_scores(case):
+    rng = np.random.default_rng(1)
+    feats = case.features.copy()
+    feats[3] = rng.standard_normal(feats[3].shape).astype(np.float32)
+    vis, cam, frames = _setup(case, feats)
+    m = match_vertices(case.vertices, vis, cam, frames, 0)
+    assert np.median(m.cos[2]) > 0.95
+    assert np.median(m.cos[3]) < 0.8
+
+
+@pytest.mark.parametrize("robust", ["huber", "geman_mcclure", "l2"])
+def test_reprojection_loss_vjp(robust):
+    rng = np.random.default_rng(2)
+    uv = rng.standard_normal((3, 20, 2)) * 2
+    tgt = rng.standard_normal((3, 20, 2))
+    wgt = rng.random((3, 20))
+    err = check_vjp(lambda u: np.array(reprojection_loss(u, tgt, wgt, robust, 1.3)),
+                    lambda u, g: reprojection_loss_vjp(u, tgt, wgt, robust, 1.3, float(g)), [uv])
+    assert err < 1e-6
+
+
+def test_robust_penalties_shapes_and_derivatives():
+    e2 = np.linspace(0.0, 25.0, 101)
+    for fn in (huber, geman_mcclure, l2):
+        rho, drho = fn(e2, 2.0)
+        num = np.gradient(rho, e2)
+        assert np.allclose(drho[1:-1], num[1:-1], rtol=0.05, atol=1e-3)
+    rho, _ = geman_mcclure(np.array([1e6]), 1.0)
+    assert rho[0] < 0.5  # redescending: bounded by s^2 / 2
