@@ -59,9 +59,11 @@ class Camera:
 
 def to_view(points: np.ndarray, camera: Camera) -> np.ndarray:
     """World points [..., 3] -> view-space points [..., 3] (OpenCV axes, z = depth)."""
-    R = camera.R.astype(points.dtype, copy=False)
+    # A contiguous R^T: numpy's stacked matmul with a transposed view of R takes a slow
+    # non-BLAS loop (~4x longer on [L, n, 3] points).
+    Rt = np.ascontiguousarray(camera.R.T, dtype=points.dtype)
     t = camera.t.astype(points.dtype, copy=False)
-    return points @ R.T + t
+    return points @ Rt + t
 
 
 def to_view_vjp(points: np.ndarray, camera: Camera, g_view: np.ndarray) -> np.ndarray:

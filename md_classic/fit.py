@@ -296,6 +296,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
                              reference_frame, channels=match_channels)
     timings["matching"] = time.perf_counter() - t
+    if match_channels:
+        extra["match_channels"] = int(match_channels)
     if objective.startswith("correspondence"):
         t = time.perf_counter()
         fit_model = anim

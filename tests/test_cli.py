@@ -231,3 +231,20 @@ def test_demo_small(tmp_path):
     assert "fit/static" in buf.getvalue()
     rig = json.loads((out / "demo_errors.json").read_text())["humanoid_walk_rig"]
     assert rig["ratio"] < 1.0
+
+
+def test_njf_handle_and_match_channel_options(inputs, tmp_path, capsys):
+    """--njf-handles sets the handle count the fit reports (0 = per-face Jacobians); a negative
+    count is a clear input error; --match-channels reaches the matching."""
+    case, p = inputs
+    base = ["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"], "--no-preview", "--quiet"]
+    assert run(base + ["--out", tmp_path / "h", "--njf-handles", "6", "--match-channels", "4"]) == 0
+    rep = json.loads((tmp_path / "h" / "report.json").read_text())
+    assert rep["njf_handles"] == 6
+    r = np.load(tmp_path / "h" / "result.npz")
+    assert r["params"].shape[1] == 9 * len(case.faces) + 9  # always full NJF parameters
+    assert run(base + ["--out", tmp_path / "f", "--njf-handles", "0"]) == 0
+    assert "njf_handles" not in json.loads((tmp_path / "f" / "report.json").read_text())
+    capsys.readouterr()
+    assert run(base + ["--out", tmp_path / "bad", "--njf-handles", "-1"]) == 2
+    assert "njf_handles must be >= 0" in capsys.readouterr().err and not (tmp_path / "bad").exists()
