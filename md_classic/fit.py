@@ -331,7 +331,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         t = time.perf_counter()
         res = minimize_frozen(ref_obj, B, options, progress=progress)
         timings["optimisation"] = time.perf_counter() - t
-        extra = {"objective": "reference"}
+        extra["objective"] = "reference"
     extra["match_stats"] = matches.stats()
 
     t = time.perf_counter()
