@@ -221,3 +221,37 @@ def reprojection_loss_vjp(uv: np.ndarray, target: np.ndarray, weight: np.ndarray
     e2 = np.sum(r ** 2, axis=-1)
     _, drho = ROBUST[robust](e2, scale)
     return (g * 2.0 * weight * drho / max(weight.sum(), 1e-12))[..., None] * r
+
+
+def reprojection_term(points: np.ndarray, camera: Camera, target: np.ndarray, weight: np.ndarray,
+                      robust: str = "huber", scale: float = 1.0, grad: bool = True):
+    """:func:`reprojection_loss` of the projected points and its gradient w.r.t. the points,
+    in one pass (the objective's hot path; equal to composing :func:`~md_classic.camera.project`,
+    :func:`reprojection_loss` and their VJPs, tested).
+
+    points [m, 3], target [m, 2], weight [m] (flattened matches: pass only weight > 0 entries;
+    the loss is normalised by the weights' sum either way). Returns (value, g_points [m, 3] or
+    None).
+    """
+    R, t, K = camera.R, camera.t, camera.K
+    x = points @ np.ascontiguousarray(R.T) + t  # view space
+    inv_z = 1.0 / x[:, 2]
+    a, b = x[:, 0] * inv_z, x[:, 1] * inv_z
+    r = np.empty((len(points), 2))
+    r[:, 0] = K[0, 0] * a + K[0, 1] * b + K[0, 2] - target[:, 0]
+    r[:, 1] = K[1, 1] * b + K[1, 2] - target[:, 1]
+    e2 = r[:, 0] ** 2 + r[:, 1] ** 2
+    rho, drho = ROBUST[robust](e2, scale)
+    norm = 1.0 / max(float(weight.sum()), 1e-12)
+    value = float(np.dot(weight, rho) * norm)
+    if not grad:
+        return value, None
+    c = 2.0 * norm * weight * drho  # d value / d r = c r
+    gu, gv = c * r[:, 0], c * r[:, 1]
+    ga = K[0, 0] * gu
+    gb = K[0, 1] * gu + K[1, 1] * gv
+    gx = np.empty_like(x)
+    gx[:, 0] = ga * inv_z
+    gx[:, 1] = gb * inv_z
+    gx[:, 2] = -(ga * a + gb * b) * inv_z
+    return value, gx @ R

@@ -305,19 +305,23 @@ class CorrespondenceObjective:
 
     def _match_term(self, V, frames, grad):
         """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V."""
-        from .camera import project, project_vjp
-        from .correspond import reprojection_loss, reprojection_loss_vjp
+        from .correspond import reprojection_term
 
-        idx = self.matches.vertices
-        X = V[:, idx]
-        uv, _ = project(X, self.camera)
-        tgt, wgt = self.matches.uv[frames], self.matches.weight[frames]
-        value = self.match_weight * reprojection_loss(uv, tgt, wgt, self.robust, self.scale)
+        # Only matches with weight > 0 contribute (rejected ones and the pinned frame don't):
+        # gather those (frame, vertex) pairs once per window.
+        key = tuple(np.asarray(frames).tolist())
+        if getattr(self, "_pairs_key", None) != key:
+            w = self.matches.weight[frames]
+            li, ni = np.nonzero(w > 0)
+            self._pairs_key = key
+            self._pairs = (li, self.matches.vertices[ni], self.matches.uv[frames][li, ni], w[li, ni])
+        li, vi, tgt, wgt = self._pairs
+        value, g = reprojection_term(V[li, vi], self.camera, tgt, wgt, self.robust, self.scale, grad)
+        value *= self.match_weight
         if not grad:
             return value, None
-        g_uv = reprojection_loss_vjp(uv, tgt, wgt, self.robust, self.scale, self.match_weight)
         gV = np.zeros_like(V)
-        gV[:, idx] = project_vjp(X, self.camera, g_uv)
+        gV[li, vi] = self.match_weight * g  # (frame, vertex) pairs are unique
         return value, gV
 
     def _regularizer_terms(self, P, V, grad):

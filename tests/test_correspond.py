@@ -93,3 +93,24 @@ def test_robust_penalties_shapes_and_derivatives():
         assert np.allclose(drho[1:-1], num[1:-1], rtol=0.05, atol=1e-3)
     rho, _ = geman_mcclure(np.array([1e6]), 1.0)
     assert rho[0] < 0.5  # redescending: bounded by s^2 / 2
+
+
+@pytest.mark.parametrize("robust", ["huber", "geman_mcclure"])
+def test_fused_reprojection_term_equals_the_composed_path(case, robust):
+    from md_classic.camera import project_vjp
+    from md_classic.correspond import reprojection_term
+
+    rng = np.random.default_rng(5)
+    cam = case.camera.scaled((44, 80))
+    X = case.gt_frames[2][:200] + 0.01 * rng.standard_normal((200, 3))
+    tgt = project(case.gt_frames[3][:200], cam)[0]
+    wgt = rng.random(200)
+    value, g = reprojection_term(X, cam, tgt, wgt, robust, 1.0)
+    uv, _ = project(X, cam)
+    ref = reprojection_loss(uv[None], tgt[None], wgt[None], robust, 1.0)
+    g_ref = project_vjp(X, cam, reprojection_loss_vjp(uv[None], tgt[None], wgt[None], robust, 1.0)[0])
+    assert abs(value - ref) <= 1e-12 * max(1.0, abs(ref))
+    np.testing.assert_allclose(g, g_ref, rtol=1e-10, atol=1e-14)
+    err = check_vjp(lambda x: np.array(reprojection_term(x, cam, tgt, wgt, robust, 1.0)[0]),
+                    lambda x, gg: float(gg) * reprojection_term(x, cam, tgt, wgt, robust, 1.0)[1], [X])
+    assert err < 1e-6
