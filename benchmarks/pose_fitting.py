@@ -281,6 +281,11 @@ def main(argv=None):
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/pose_fitting.json, "
                                                 "pose_fitting_quick.json with --quick)")
     ap.add_argument("--markdown", default=None, help="print the README table of an existing results JSON")
+    ap.add_argument("--rows", default=None,
+                    help="only these rows: comma-separated of reference,rgb,per_face,default "
+                         "(torch with --torch; static always)")
+    ap.add_argument("--update", action="store_true",
+                    help="merge into the existing --out JSON, replacing the rows run now")
     args = ap.parse_args(argv)
     if args.markdown:
         with open(args.markdown) as fh:
@@ -304,15 +309,18 @@ def main(argv=None):
             static_v = np.repeat(case["gt_vertices"][:1], L, 0)
             static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
             rows = {"static": dict(evaluate(case, static_v, static_j), seconds=0.0)}
+            want = set((args.rows or "reference,rgb,per_face,default").split(","))
             if args.torch:  # the published optimiser (torch reference)
                 rows["torch_published"] = run_torch(case, args.torch_iters, args.torch_threads)
-            rows["md_reference"] = run_md(case, "reference")
-            if not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video, same driver
+            if "reference" in want:
+                rows["md_reference"] = run_md(case, "reference")
+            if "rgb" in want and not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video
                 rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
-            if case["model"] == "njf":  # the correspondence stage with free per-face Jacobians
+            if "per_face" in want and case["model"] == "njf":  # correspondence, free per-face Jacobians
                 rows["md_per_face"] = run_md(case, "correspondence", njf_handles=0)
-            rows["md_correspondence"] = run_md(case, "correspondence")
-            rows["md_default"] = rows["md_correspondence"]  # the default objective
+            if "default" in want:
+                rows["md_correspondence"] = run_md(case, "correspondence")
+                rows["md_default"] = rows["md_correspondence"]  # the default objective
             if args.match_channels:
                 rows["md_match_pca"] = run_md(case, "correspondence", match_channels=args.match_channels)
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"
@@ -329,6 +337,11 @@ def main(argv=None):
                       f"{key} {m[key]:.4f}+-{m[key + '_std']:.4f}  PA {m[pa]:.4f}+-{m[pa + '_std']:.4f}  "
                       f"Accel {m['Accel']:.4f}+-{m['Accel_std']:.4f}  {m['seconds']:6.1f} s", flush=True)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
+    if args.update and os.path.exists(args.out):
+        with open(args.out) as fh:
+            old = json.load(fh)
+        new_keys = {(r["case"], r["noise"], r["row"]) for r in results}
+        results = [r for r in old if (r["case"], r["noise"], r["row"]) not in new_keys] + results
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
     print(f"wrote {args.out}")

@@ -549,7 +549,19 @@ class LBSModel(AnimationModel):
     # -- forward --------------------------------------------------------------------------
 
     def _forward(self, params):
-        """All intermediates of one evaluation (the VJP needs them)."""
+        """All intermediates of one evaluation (the VJP needs them).
+
+        The optimiser calls vertices(p) and then vertices_vjp(p, g) at the same p, so the
+        intermediates of the last call are kept and reused when p is unchanged.
+        """
+        cache = getattr(self, "_forward_cache", None)
+        if cache is not None and cache[0].shape == np.shape(params) and np.array_equal(cache[0], params):
+            return cache[1]
+        f = self._forward_uncached(params)
+        self._forward_cache = (np.array(params, dtype=np.float64), f)
+        return f
+
+    def _forward_uncached(self, params):
         o, tr = self._split(params)
         L = o.shape[0]
         R_loc = self.R_init @ axis_angle_to_matrix(o)  # [L, J, 3, 3]
@@ -666,8 +678,8 @@ class ExpressionLBSModel(LBSModel):
         base = super().pack(offsets, translation)
         return base if not self._n_expr else np.concatenate([base, np.zeros((len(base), self._n_expr))], 1)
 
-    def _forward(self, params):
-        f = super()._forward(params)
+    def _forward_uncached(self, params):
+        f = super()._forward_uncached(params)
         if self._n_expr:
             psi = np.asarray(params, np.float64)[:, self.group("expression").slice]
             f["v"] = f["v"] + self.expression_scale * np.einsum("nck,lk->lnc", self.exprdirs, psi)
