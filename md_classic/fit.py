@@ -26,6 +26,11 @@ from .reproject import reproject_reference
 
 from .models.build import MODELS
 OBJECTIVES = ("correspondence", "correspondence+render", "reference")
+# Rigs, correspondence fits: the depth regulariser (relative view depths kept as in the
+# reference frame) at 30x the torch weight resolves part of the depth ambiguity of 2-D matches
+# (benchmarks/pose_fitting.py, README); NJF keeps the torch weight (its bends towards the
+# camera are genuine depth motion, which the stronger prior suppressed).
+RIG_CORRESPONDENCE_DEPTH_WEIGHT = 0.3
 DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measured, README
 
 
@@ -252,7 +257,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     ``"smal"``, ``"flame"`` (the official model file as ``mesh``; shape ``betas`` fixed, default
     zeros); reference_frame: the frame the mesh's pose matches;
     image_size: the video resolution (H, W) for ``params.json`` cameras (default 704x1280);
-    weights: loss weights (default: the torch code's); n_basis: temporal basis size;
+    weights: loss weights (default: the torch code's, except the depth weight of rig
+    correspondence fits, ``RIG_CORRESPONDENCE_DEPTH_WEIGHT``); n_basis: temporal basis size;
     objective: ``"correspondence"`` (default: match vertices by feature, fit a robust
     reprojection loss plus the reference regularisers), ``"correspondence+render"`` (then refine
     on the reference objective with the match term kept) or ``"reference"`` (the torch objective,
@@ -309,13 +315,17 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
             extra["njf_handles"] = fit_model.n_handles
             timings["handles"] = time.perf_counter() - t
             t = time.perf_counter()
-        corr = CorrespondenceObjective(fit_model, cam_feat, matches, weights, match_weight=match_weight,
+        corr_weights = weights
+        if weights is None and model != "njf":
+            corr_weights = LossWeights(depth=RIG_CORRESPONDENCE_DEPTH_WEIGHT)
+            extra["correspondence_weights"] = dict(corr_weights.__dict__)
+        corr = CorrespondenceObjective(fit_model, cam_feat, matches, corr_weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         if fit_model is not anim:  # back to the full per-face NJF parameters
             res.params = fit_model.full_params(res.params)
             res.coeffs = fit_model.full_deviation(res.coeffs)
-            corr = CorrespondenceObjective(anim, cam_feat, matches, weights, match_weight=match_weight)
+            corr = CorrespondenceObjective(anim, cam_feat, matches, corr_weights, match_weight=match_weight)
         timings["optimisation"] = time.perf_counter() - t
         extra.update({"objective": objective, "correspondence_loss": res.fun,
                       "correspondence_terms": res.terms})
