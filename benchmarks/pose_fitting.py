@@ -235,13 +235,16 @@ TABLE_ROWS = (("torch_published", "published optimiser (torch)"), ("md_reference
 def markdown_table(results) -> str:
     """README table: one line per (case, noise): the static baseline's error, each row's ratio over
     static ("—": not run), default / published (the default's ratio over the published
-    optimiser's), the default's details and the times of the default and the published optimiser."""
+    optimiser's), the default's details and the times of the default and the published optimiser.
+    Columns of rows that no case has are left out."""
     by = {}
     for r in results:
         by.setdefault((r["case"], r["noise"]), {})[r["row"]] = r
-    lines = ["| case | noise | static error | " + " | ".join(label for _, label in TABLE_ROWS)
+    present = {r["row"] for r in results}
+    table_rows = [(name, label) for name, label in TABLE_ROWS if name in present or name == "md_default"]
+    lines = ["| case | noise | static error | " + " | ".join(label for _, label in table_rows)
              + " | default / published | default: metric / PA / Accel (mean +- std) | time: default / published |",
-             "|---|---|---|" + "---|" * len(TABLE_ROWS) + "---|---|---|"]
+             "|---|---|---|" + "---|" * len(table_rows) + "---|---|---|"]
     for (case, noise), rows in by.items():
         d = rows.get("md_default")
         if d is None:
@@ -252,7 +255,7 @@ def markdown_table(results) -> str:
         def ratio(name):
             return f"{rows[name]['ratio']:.3f}" if rows.get(name) else "—"
 
-        cells = [f"**{ratio(name)}**" if name == "md_default" else ratio(name) for name, _ in TABLE_ROWS]
+        cells = [f"**{ratio(name)}**" if name == "md_default" else ratio(name) for name, _ in table_rows]
         t = rows.get("torch_published")
         vs = f"{d['ratio'] / t['ratio']:.2f}" if t and t["ratio"] > 0 else "—"
         st = rows.get("static")
