@@ -285,6 +285,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         weights = LossWeights.from_dict(weights)
     if njf_handles is not None and int(njf_handles) < 0:
         raise InputError(None, f"njf_handles must be >= 0 (0 = per-face Jacobians), got {njf_handles}")
+    if match_channels is not None and int(match_channels) < 1:
+        raise InputError(None, f"match_channels must be >= 1 (or None for the exact search), got {match_channels}")
     prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
                          image_size=image_size, weights=weights, max_vertices=max_vertices,
                          backend=backend, betas=betas, render_loss=render_loss)
