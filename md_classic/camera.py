@@ -71,28 +71,36 @@ def to_view_vjp(points: np.ndarray, camera: Camera, g_view: np.ndarray) -> np.nd
     return g_view @ camera.R.astype(g_view.dtype, copy=False)
 
 
-def project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """World points [..., 3] -> (pixel coordinates [..., 2] (u right, v down), depth [...])."""
-    x = to_view(points, camera)
-    K = camera.K.astype(points.dtype, copy=False)
-    z = x[..., 2]
-    uv = np.stack([K[0, 0] * x[..., 0] / z + K[0, 1] * x[..., 1] / z + K[0, 2],
-                   K[1, 1] * x[..., 1] / z + K[1, 2]], axis=-1)
-    return uv, z
+def view_to_pixels(x: np.ndarray, camera: Camera) -> np.ndarray:
+    """View-space points [..., 3] -> pixel coordinates [..., 2] (u right, v down)."""
+    K = camera.K.astype(x.dtype, copy=False)
+    inv_z = 1.0 / x[..., 2]
+    a, b = x[..., 0] * inv_z, x[..., 1] * inv_z
+    return np.stack([K[0, 0] * a + K[0, 1] * b + K[0, 2], K[1, 1] * b + K[1, 2]], axis=-1)
 
 
-def project_vjp(points: np.ndarray, camera: Camera, g_uv: np.ndarray,
-                g_z: np.ndarray | None = None) -> np.ndarray:
-    """VJP of :func:`project`: (g_uv [..., 2], g_z [...]) -> gradient w.r.t. points [..., 3]."""
-    x = to_view(points, camera)
-    K = camera.K.astype(points.dtype, copy=False)
+def view_to_pixels_vjp(x: np.ndarray, camera: Camera, g_uv: np.ndarray) -> np.ndarray:
+    """VJP of :func:`view_to_pixels`: g_uv [..., 2] -> gradient w.r.t. x [..., 3]."""
+    K = camera.K.astype(x.dtype, copy=False)
     inv_z = 1.0 / x[..., 2]
     a, b = x[..., 0] * inv_z, x[..., 1] * inv_z
     gu, gv = g_uv[..., 0], g_uv[..., 1]
     # u = K00 a + K01 b + K02, v = K11 b + K12, a = x/z, b = y/z
     ga = K[0, 0] * gu
     gb = K[0, 1] * gu + K[1, 1] * gv
-    gx = np.stack([ga * inv_z, gb * inv_z, -(ga * a + gb * b) * inv_z], axis=-1)
+    return np.stack([ga * inv_z, gb * inv_z, -(ga * a + gb * b) * inv_z], axis=-1)
+
+
+def project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """World points [..., 3] -> (pixel coordinates [..., 2] (u right, v down), depth [...])."""
+    x = to_view(points, camera)
+    return view_to_pixels(x, camera), x[..., 2]
+
+
+def project_vjp(points: np.ndarray, camera: Camera, g_uv: np.ndarray,
+                g_z: np.ndarray | None = None) -> np.ndarray:
+    """VJP of :func:`project`: (g_uv [..., 2], g_z [...]) -> gradient w.r.t. points [..., 3]."""
+    gx = view_to_pixels_vjp(to_view(points, camera), camera, g_uv)
     if g_z is not None:
         gx[..., 2] += g_z
     return to_view_vjp(points, camera, gx)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .camera import Camera, project
+from .camera import Camera, project, to_view, to_view_vjp, view_to_pixels, view_to_pixels_vjp
 from .render import EPS
 from .reproject import bilinear_weights
 
@@ -233,25 +233,13 @@ def reprojection_term(points: np.ndarray, camera: Camera, target: np.ndarray, we
     the loss is normalised by the weights' sum either way). Returns (value, g_points [m, 3] or
     None).
     """
-    R, t, K = camera.R, camera.t, camera.K
-    x = points @ np.ascontiguousarray(R.T) + t  # view space
-    inv_z = 1.0 / x[:, 2]
-    a, b = x[:, 0] * inv_z, x[:, 1] * inv_z
-    r = np.empty((len(points), 2))
-    r[:, 0] = K[0, 0] * a + K[0, 1] * b + K[0, 2] - target[:, 0]
-    r[:, 1] = K[1, 1] * b + K[1, 2] - target[:, 1]
-    e2 = r[:, 0] ** 2 + r[:, 1] ** 2
+    x = to_view(points, camera)  # one view-space transform serves value and gradient
+    r = view_to_pixels(x, camera) - target
+    e2 = np.sum(r * r, axis=1)
     rho, drho = ROBUST[robust](e2, scale)
     norm = 1.0 / max(float(weight.sum()), 1e-12)
     value = float(np.dot(weight, rho) * norm)
     if not grad:
         return value, None
-    c = 2.0 * norm * weight * drho  # d value / d r = c r
-    gu, gv = c * r[:, 0], c * r[:, 1]
-    ga = K[0, 0] * gu
-    gb = K[0, 1] * gu + K[1, 1] * gv
-    gx = np.empty_like(x)
-    gx[:, 0] = ga * inv_z
-    gx[:, 1] = gb * inv_z
-    gx[:, 2] = -(ga * a + gb * b) * inv_z
-    return value, gx @ R
+    g_uv = (2.0 * norm * weight * drho)[:, None] * r  # d value / d uv
+    return value, to_view_vjp(points, camera, view_to_pixels_vjp(x, camera, g_uv))

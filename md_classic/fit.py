@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -320,19 +320,21 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         corr_weights = weights
         if weights is None and model != "njf":
             corr_weights = LossWeights(depth=RIG_CORRESPONDENCE_DEPTH_WEIGHT)
-            extra["correspondence_weights"] = dict(corr_weights.__dict__)
+            extra["correspondence_weights"] = asdict(corr_weights)
         corr = CorrespondenceObjective(fit_model, cam_feat, matches, corr_weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         if fit_model is not anim:  # back to the full per-face NJF parameters
             res.params = fit_model.full_params(res.params)
             res.coeffs = fit_model.full_deviation(res.coeffs)
-            corr = CorrespondenceObjective(anim, cam_feat, matches, corr_weights, match_weight=match_weight)
         timings["optimisation"] = time.perf_counter() - t
         extra.update({"objective": objective, "correspondence_loss": res.fun,
                       "correspondence_terms": res.terms})
         if objective == "correspondence+render" and not res.interrupted:
             t = time.perf_counter()
+            if fit_model is not anim:  # the refinement's match term acts on per-face NJF
+                corr = CorrespondenceObjective(anim, cam_feat, matches, corr_weights,
+                                               match_weight=match_weight)
             refine = RefinementObjective(ref_obj, corr)
             r2 = minimize_frozen(refine, B, options or OptimizeOptions(n_stages=1), progress=progress,
                                  start=res.coeffs)

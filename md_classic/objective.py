@@ -302,20 +302,24 @@ class CorrespondenceObjective:
         self.n_frames = matches.uv.shape[0]
         self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
+        self._pairs = (None, None)  # (window frames, the window's weight > 0 matches)
+
+    def _window_matches(self, frames):
+        """(frame index within the window [m], vertex [m], target uv [m, 2], weight [m]) of the
+        matches with weight > 0 (rejected ones and the pinned frame carry nothing); built once
+        per window."""
+        key = tuple(np.asarray(frames).tolist())
+        if self._pairs[0] != key:
+            w = self.matches.weight[frames]
+            li, ni = np.nonzero(w > 0)
+            self._pairs = (key, (li, self.matches.vertices[ni], self.matches.uv[frames][li, ni], w[li, ni]))
+        return self._pairs[1]
 
     def _match_term(self, V, frames, grad):
         """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V."""
         from .correspond import reprojection_term
 
-        # Only matches with weight > 0 contribute (rejected ones and the pinned frame don't):
-        # gather those (frame, vertex) pairs once per window.
-        key = tuple(np.asarray(frames).tolist())
-        if getattr(self, "_pairs_key", None) != key:
-            w = self.matches.weight[frames]
-            li, ni = np.nonzero(w > 0)
-            self._pairs_key = key
-            self._pairs = (li, self.matches.vertices[ni], self.matches.uv[frames][li, ni], w[li, ni])
-        li, vi, tgt, wgt = self._pairs
+        li, vi, tgt, wgt = self._window_matches(frames)
         value, g = reprojection_term(V[li, vi], self.camera, tgt, wgt, self.robust, self.scale, grad)
         value *= self.match_weight
         if not grad:

@@ -124,49 +124,14 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
     ys, xs = np.nonzero(footprint)
     if len(ys):
         # Filling replaces the upsampled value on each footprint pixel by the mean, so
-        # subtract Dn (Up ref - mean) restricted to the footprint. Up (footprint pixel <- its
-        # reference taps) and Dn (output pixel <- footprint pixels) are sparse; their
-        # product [h*w, h*w] is applied once, with no [footprint, A] intermediate.
-        n = len(ys)
-        rows, cols, vals = [], [], []
-        for jh, wh in _taps(Uh):
-            for jw, ww in _taps(Uw):
-                v = wh[ys] * ww[xs]
-                keep = v != 0
-                rows.append(np.flatnonzero(keep))
-                cols.append((jh[ys] * w + jw[xs])[keep])
-                vals.append(v[keep])
-        Up = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                           shape=(n, h * w))
-        rows, cols, vals = [], [], []
-        for ih, vh in _taps(Dh.T.tocsr()):
-            for iw, vw in _taps(Dw.T.tocsr()):
-                v = vh[ys] * vw[xs]
-                keep = v != 0
-                rows.append((ih[ys] * w + iw[xs])[keep])
-                cols.append(np.flatnonzero(keep))
-                vals.append(v[keep])
-        Dn = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                           shape=(h * w, n))
+        # subtract Dn (Up ref - mean) restricted to the footprint: Up = (Uh kron Uw) and
+        # Dn = (Dh kron Dw) are the separable resizes as sparse [H*W, h*w] / [h*w, H*W]
+        # maps, kept at the footprint's video pixels; no [footprint, A] intermediate.
+        fp = ys * W + xs
+        Up = sp.kron(Uh, Uw, format="csr")[fp]  # [n, h*w]
+        Dn = sp.kron(Dh, Dw, format="csc")[:, fp]  # [h*w, n]
         out -= (Dn @ Up) @ ref.reshape(h * w, A) - mean * np.asarray(Dn.sum(axis=1))
     return out.reshape(h, w, A).astype(np.float32)
-
-
-def _taps(S: sp.csr_matrix) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Row-wise non-zeros of a sparse matrix as [(column index [n_rows], weight [n_rows])] per
-    tap slot, padded with weight 0 (resize matrices have a few taps per row)."""
-    S = S.tocsr()
-    counts = np.diff(S.indptr)
-    out = []
-    for t in range(int(counts.max(initial=0))):
-        idx = np.zeros(S.shape[0], dtype=np.int64)
-        wt = np.zeros(S.shape[0])
-        has = counts > t
-        pos = S.indptr[:-1][has] + t
-        idx[has] = S.indices[pos]
-        wt[has] = S.data[pos]
-        out.append((idx, wt))
-    return out
 
 
 def reproject_reference(vertices: np.ndarray, faces: np.ndarray, reference: np.ndarray,

@@ -66,3 +66,22 @@ class AnimationModel:
     def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
         """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
         raise NotImplementedError
+
+
+class LastCall:
+    """``fn(x)`` remembered for the last ``x`` (an array; compared by value).
+
+    The optimisers evaluate ``vertices(p)`` and then ``vertices_vjp(p, g)`` at the same ``p``;
+    models wrap their expensive forward stage in one of these so the VJP reuses it.
+    """
+
+    def __init__(self, fn):
+        self.fn = fn
+        self._key = None
+        self._value = None
+
+    def __call__(self, x: np.ndarray):
+        if self._key is None or self._key.shape != np.shape(x) or not np.array_equal(self._key, x):
+            self._value = self.fn(x)
+            self._key = np.array(x, dtype=np.float64)
+        return self._value

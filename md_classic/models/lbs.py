@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from md_classic.errors import InputError
-from md_classic.models.base import AnimationModel, ParamGroup
+from md_classic.models.base import AnimationModel, LastCall, ParamGroup
 from md_classic.rotation import axis_angle_to_matrix, axis_angle_to_matrix_vjp
 
 # The torch code multiplies the learnt translation by 0.1 (a step-size rescaling).
@@ -435,6 +435,8 @@ class LBSModel(AnimationModel):
     def __init__(self, rest_vertices, faces, parents, joint_rest_local, inverse_bind,
                  skin_joints, skin_weights, posedirs=None, pose_blend_fn: PoseBlendFn | None = None,
                  scale: float = 1.0, offset=(0.0, 0.0, 0.0), joint_names=None, root_parent=None):
+        self._forward_last = LastCall(self._forward_uncached)
+        self._skin_cache = None  # (S, S^T) of skinning_matrix, built on first use
         V = np.asarray(rest_vertices, dtype=np.float64)
         F = np.asarray(faces)
         if V.ndim != 2 or V.shape[1] != 3 or not np.all(np.isfinite(V)):
@@ -549,17 +551,9 @@ class LBSModel(AnimationModel):
     # -- forward --------------------------------------------------------------------------
 
     def _forward(self, params):
-        """All intermediates of one evaluation (the VJP needs them).
-
-        The optimiser calls vertices(p) and then vertices_vjp(p, g) at the same p, so the
-        intermediates of the last call are kept and reused when p is unchanged.
-        """
-        cache = getattr(self, "_forward_cache", None)
-        if cache is not None and cache[0].shape == np.shape(params) and np.array_equal(cache[0], params):
-            return cache[1]
-        f = self._forward_uncached(params)
-        self._forward_cache = (np.array(params, dtype=np.float64), f)
-        return f
+        """All intermediates of one evaluation (the VJP needs them); those of the last params
+        are kept, since vertices(p) is followed by vertices_vjp(p, g) at the same p."""
+        return self._forward_last(params)
 
     def _forward_uncached(self, params):
         o, tr = self._split(params)
@@ -591,7 +585,7 @@ class LBSModel(AnimationModel):
 
     def _skin_matrix(self):
         """(S [N, 4J], S^T) of the fixed bind vertices (:func:`skinning_matrix`), built once."""
-        if getattr(self, "_skin_cache", None) is None:
+        if self._skin_cache is None:
             S = skinning_matrix(self.bind_vertices, self.weights)
             self._skin_cache = (S, S.T.tocsr())
         return self._skin_cache

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
 from md_classic.errors import InputError
-from md_classic.models.base import AnimationModel, ParamGroup
+from md_classic.models.base import AnimationModel, LastCall, ParamGroup
 from md_classic.models.prepare import check_mesh_arrays, vertex_components, zero_area_faces
 from md_classic.rotation import axis_angle_to_matrix, axis_angle_to_matrix_vjp
 
@@ -82,7 +82,60 @@ def _factorize(A: sp.csc_matrix):
     return lu.solve
 
 
-class NJFModel(AnimationModel):
+class JacobianFieldModel(AnimationModel):
+    """The NJF parameter layout and posing shared by :class:`NJFModel` and the handle-field
+    model: per frame ``n_blocks`` 3x3 Jacobians (row-major), a rotation vector, a translation
+    and a rotation centre (P = 9 n_blocks + 9; ``p_init`` = identity Jacobians and zeros), and
+    vertices ``rigid_transform(deform(J), rot, trans, center)``.
+
+    Subclasses call :meth:`_init_layout` and set ``self._deformed`` (J [L, n_blocks, 3, 3] ->
+    [L, N, 3], a :class:`~md_classic.models.base.LastCall` so the VJP reuses the forward pass)
+    and implement ``_deformed_vjp(J, g [L, N, 3]) -> [L, n_blocks, 3, 3]``.
+    """
+
+    jacobian_group = "jacobians"
+
+    def _init_layout(self, n_blocks: int) -> None:
+        self.n_blocks = int(n_blocks)
+        n_jac = 9 * self.n_blocks
+        self.groups = [
+            ParamGroup("jacobians", 0, n_jac, fidelity=False),
+            ParamGroup("rotation", n_jac, n_jac + 3),
+            ParamGroup("translation", n_jac + 3, n_jac + 6),
+            ParamGroup("center", n_jac + 6, n_jac + 9),
+        ]
+        self.p_init = np.concatenate([np.tile(np.eye(3).ravel(), self.n_blocks), np.zeros(9)])
+
+    def _split(self, params: np.ndarray):
+        """params [L, P] -> (J [L, n_blocks, 3, 3], rot, trans, center [L, 3])."""
+        p = np.asarray(params, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != self.n_params:
+            raise ValueError(f"expected params [L, {self.n_params}], got {p.shape}")
+        n_jac = 9 * self.n_blocks
+        J = p[:, :n_jac].reshape(p.shape[0], self.n_blocks, 3, 3)
+        return J, p[:, n_jac:n_jac + 3], p[:, n_jac + 3:n_jac + 6], p[:, n_jac + 6:n_jac + 9]
+
+    def vertices(self, params: np.ndarray) -> np.ndarray:
+        """params [L, P] -> posed vertices [L, N, 3]."""
+        J, rot, trans, center = self._split(params)
+        return rigid_transform(self._deformed(J), rot, trans, center)
+
+    def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
+        """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
+        J, rot, trans, center = self._split(params)
+        u = self._deformed(J)
+        g_u, g_rot, g_trans, g_center = rigid_transform_vjp(u, rot, trans, center, g_vertices)
+        L, n_jac = J.shape[0], 9 * self.n_blocks
+        out = np.empty((L, self.n_params))
+        # Write the (transposed-view) Jacobian gradient straight into place: one copy, not two.
+        out[:, :n_jac].reshape(J.shape)[...] = self._deformed_vjp(J, g_u)
+        out[:, n_jac:n_jac + 3] = g_rot
+        out[:, n_jac + 3:n_jac + 6] = g_trans
+        out[:, n_jac + 6:] = g_center
+        return out
+
+
+class NJFModel(JacobianFieldModel):
     """NJF deformation of a fixed triangle mesh.
 
     vertices [N, 3], faces [M, 3]: the rest mesh (one connected component, no zero-area faces;
@@ -101,7 +154,6 @@ class NJFModel(AnimationModel):
     """
 
     name = "njf"
-    jacobian_group = "jacobians"
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         V, F = check_mesh_arrays(vertices, faces)
@@ -133,16 +185,9 @@ class NJFModel(AnimationModel):
         self.n_factorizations = 0
         self.n_solves = 0
         self._solve_reduced = self._factorize(lap[1:, 1:].tocsc())
-        self._cache = None  # (jacobian block, Poisson vertices) of the last forward pass
-
-        n_jac = 9 * M
-        self.groups = [
-            ParamGroup("jacobians", 0, n_jac, fidelity=False),
-            ParamGroup("rotation", n_jac, n_jac + 3),
-            ParamGroup("translation", n_jac + 3, n_jac + 6),
-            ParamGroup("center", n_jac + 6, n_jac + 9),
-        ]
-        self.p_init = np.concatenate([np.tile(np.eye(3).ravel(), M), np.zeros(9)])
+        self._deformed = LastCall(self.poisson_vertices)
+        self._deformed_vjp = self.poisson_vertices_vjp
+        self._init_layout(M)
 
     # -- linear algebra -------------------------------------------------------------------
 
@@ -186,43 +231,3 @@ class NJFModel(AnimationModel):
         y = self._solve(np.ascontiguousarray(gc.transpose(1, 0, 2).reshape(N, 3 * L)))
         g_field = self._w[:, None] * (self.G @ y)  # [3M, 3L]
         return g_field.reshape(M, 3, L, 3).transpose(2, 0, 3, 1)
-
-    # -- full model -----------------------------------------------------------------------
-
-    def _split(self, params: np.ndarray):
-        """params [L, P] -> (J [L, M, 3, 3], rot, trans, center [L, 3])."""
-        p = np.asarray(params, dtype=np.float64)
-        if p.ndim != 2 or p.shape[1] != self.n_params:
-            raise ValueError(f"expected params [L, {self.n_params}], got {p.shape}")
-        n_jac = 9 * self.faces.shape[0]
-        J = p[:, :n_jac].reshape(p.shape[0], -1, 3, 3)
-        return J, p[:, n_jac:n_jac + 3], p[:, n_jac + 3:n_jac + 6], p[:, n_jac + 6:n_jac + 9]
-
-    def _poisson_cached(self, J: np.ndarray) -> np.ndarray:
-        # The optimiser calls vertices(p) and then vertices_vjp(p, g) with the same p; the VJP
-        # needs the Poisson output again, so keep the last one instead of solving twice.
-        if self._cache is not None and np.array_equal(self._cache[0], J):
-            return self._cache[1]
-        u = self.poisson_vertices(J)
-        self._cache = (J.copy(), u)
-        return u
-
-    def vertices(self, params: np.ndarray) -> np.ndarray:
-        """params [L, P] -> posed vertices [L, N, 3]."""
-        J, rot, trans, center = self._split(params)
-        u = self._poisson_cached(J)
-        return rigid_transform(u, rot, trans, center)
-
-    def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
-        """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
-        J, rot, trans, center = self._split(params)
-        u = self._poisson_cached(J)
-        g_u, g_rot, g_trans, g_center = rigid_transform_vjp(u, rot, trans, center, g_vertices)
-        L, n_jac = J.shape[0], 9 * self.faces.shape[0]
-        out = np.empty((L, self.n_params))
-        # Write the (transposed-view) Jacobian gradient straight into place: one copy, not two.
-        out[:, :n_jac].reshape(J.shape)[...] = self.poisson_vertices_vjp(J, g_u)
-        out[:, n_jac:n_jac + 3] = g_rot
-        out[:, n_jac + 3:n_jac + 6] = g_trans
-        out[:, n_jac + 6:] = g_center
-        return out

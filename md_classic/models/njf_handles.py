@@ -28,10 +28,8 @@ import igl
 import numpy as np
 import scipy.sparse as sp
 
-from .base import AnimationModel, ParamGroup
-from .njf import NJFModel, _factorize, rigid_transform, rigid_transform_vjp
-
-_EYE9 = np.eye(3).ravel()
+from .base import LastCall
+from .njf import JacobianFieldModel, NJFModel, _factorize
 
 
 def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -80,7 +78,7 @@ def handle_weights(vertices: np.ndarray, faces: np.ndarray, n_handles: int, k: i
     return W, centres
 
 
-class HandleNJFModel(AnimationModel):
+class HandleNJFModel(JacobianFieldModel):
     """NJF restricted to handle Jacobian fields (see the module docstring).
 
     njf: the full :class:`~md_classic.models.njf.NJFModel` (same rest mesh); n_handles: number
@@ -95,7 +93,6 @@ class HandleNJFModel(AnimationModel):
     """
 
     name = "njf_handles"
-    jacobian_group = "jacobians"
 
     def __init__(self, njf: NJFModel, n_handles: int = 128, k: int = 4):
         self.njf = njf
@@ -115,23 +112,9 @@ class HandleNJFModel(AnimationModel):
         Z = njf._solve(np.asarray((njf._GtA @ field).todense()))  # [N, 3n]
         Z -= Z.mean(axis=0)
         self.Z = np.ascontiguousarray(Z)
-        self._cache = None  # (H, deformed vertices) of the last forward pass
-        n_jac = 9 * n
-        self.groups = [
-            ParamGroup("jacobians", 0, n_jac, fidelity=False),
-            ParamGroup("rotation", n_jac, n_jac + 3),
-            ParamGroup("translation", n_jac + 3, n_jac + 6),
-            ParamGroup("center", n_jac + 6, n_jac + 9),
-        ]
-        self.p_init = np.concatenate([np.tile(_EYE9, n), np.zeros(9)])
-
-    def _split(self, params: np.ndarray):
-        p = np.asarray(params, dtype=np.float64)
-        if p.ndim != 2 or p.shape[1] != self.n_params:
-            raise ValueError(f"expected params [L, {self.n_params}], got {p.shape}")
-        n_jac = 9 * self.n_handles
-        H = p[:, :n_jac].reshape(p.shape[0], self.n_handles, 3, 3)
-        return H, p[:, n_jac:n_jac + 3], p[:, n_jac + 3:n_jac + 6], p[:, n_jac + 6:n_jac + 9]
+        self._deformed = LastCall(self.deformed)
+        self._deformed_vjp = self.deformed_vjp
+        self._init_layout(n)
 
     def _deviation_matrix(self, H: np.ndarray) -> np.ndarray:
         """H [L, n, 3, 3] -> D [3n, 3L] with D[3b + d, 3l + k] = H[l, b, k, d] - I[k, d]."""
@@ -145,37 +128,12 @@ class HandleNJFModel(AnimationModel):
         u = self.Z @ self._deviation_matrix(H)  # [N, 3L]
         return u.reshape(N, L, 3).transpose(1, 0, 2) + self.rest_vertices
 
-    def deformed_vjp(self, g: np.ndarray) -> np.ndarray:
-        """dLoss/du [L, N, 3] -> dLoss/dH [L, n, 3, 3] (the map is affine in H)."""
+    def deformed_vjp(self, H: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(H [L, n, 3, 3], dLoss/du [L, N, 3]) -> dLoss/dH [L, n, 3, 3] (the map is affine in
+        H, which only supplies the shape)."""
         L, N = g.shape[0], g.shape[1]
         gD = self.Z.T @ np.ascontiguousarray(g.transpose(1, 0, 2).reshape(N, 3 * L))  # [3n, 3L]
         return gD.reshape(self.n_handles, 3, L, 3).transpose(2, 0, 3, 1)
-
-    def _deformed_cached(self, H: np.ndarray) -> np.ndarray:
-        # vertices(p) is followed by vertices_vjp(p, g) at the same p: reuse the product.
-        if self._cache is not None and np.array_equal(self._cache[0], H):
-            return self._cache[1]
-        u = self.deformed(H)
-        self._cache = (H.copy(), u)
-        return u
-
-    def vertices(self, params: np.ndarray) -> np.ndarray:
-        """params [L, P] -> posed vertices [L, N, 3]."""
-        H, rot, trans, center = self._split(params)
-        return rigid_transform(self._deformed_cached(H), rot, trans, center)
-
-    def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
-        """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
-        H, rot, trans, center = self._split(params)
-        u = self._deformed_cached(H)
-        g_u, g_rot, g_trans, g_center = rigid_transform_vjp(u, rot, trans, center, g_vertices)
-        L, n_jac = H.shape[0], 9 * self.n_handles
-        out = np.empty((L, self.n_params))
-        out[:, :n_jac] = self.deformed_vjp(g_u).reshape(L, n_jac)
-        out[:, n_jac:n_jac + 3] = g_rot
-        out[:, n_jac + 3:n_jac + 6] = g_trans
-        out[:, n_jac + 6:] = g_center
-        return out
 
     # -- to the full NJF parameters ---------------------------------------------------------
 
