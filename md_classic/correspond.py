@@ -66,7 +66,9 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
 def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
                    unit_frames, reference_frame: int, *, fb_threshold: float = 1.5,
                    temperature: float = 0.02, chunk: int = 2048,
-                   channels: int | None = None, scores: str = "auto") -> Matches:
+                   channels: int | None = None, scores: str = "auto",
+                   search: str = "candidates", margin: float = 0.2,
+                   search_channels: int = 32) -> Matches:
     """Match the reference-visible vertices into every frame.
 
     vertices: [N, 3] mesh in the reference pose; visible: [N] bool (reference visibility);
@@ -78,6 +80,16 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     fit errors is measured in ``benchmarks/pose_fitting.py --match-channels``.
     scores: how the exact score maps are computed: ``"pixels"`` (through the pixel-to-pixel
     map), ``"direct"`` (vertex features times targets) or ``"auto"`` (the cheaper one).
+    search: ``"exact"`` scores every vertex against every target pixel at full channels;
+    ``"candidates"`` (default) first scores the target pixels against each reference footprint
+    pixel approximately (the features projected on the footprint's top ``search_channels``
+    principal directions, or exactly when there are few channels), keeps every target pixel
+    within ``margin`` (cosine units) of some footprint pixel's best, plus their 8-neighbours, and
+    takes the exact full-channel argmax, soft-argmax and backward match over that set. A vertex's
+    score map is a convex mix of at most four footprint pixels' maps, so its exact maximum lies
+    in the set unless the approximation errs by more than the margin; the matches equal the
+    exact search's for all but a few vertices in ten thousand (tests/test_correspond.py,
+    benchmarks/speed.py), and a frame with no clear maximum falls back towards the full search.
     """
     h, w = camera.image_size
     idx = np.flatnonzero(visible)
@@ -122,7 +134,13 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     A_eff = ref.shape[1]
     if scores not in ("auto", "pixels", "direct"):
         raise ValueError(f"scores must be 'auto', 'pixels' or 'direct', got {scores!r}")
+    if search not in ("exact", "candidates"):
+        raise ValueError(f"search must be 'exact' or 'candidates', got {search!r}")
     direct = (n - len(support)) * A_eff < 32 * n if scores == "auto" else scores == "direct"
+    if search == "candidates":
+        # the footprint pixels (columns of the support the vertices actually sample)
+        fp = np.flatnonzero(np.diff(Wv.tocsc().indptr) > 0)
+        cand = _CandidateSearch(ref, fp, Wv[:, fp].tocsr(), a, (h, w), margin, search_channels)
     for l in range(L):
         if l == reference_frame:
             uv[l], cos[l], fb[l] = uv_ref, 1.0, 0.0
@@ -130,30 +148,91 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
         T = unit_frames(l).astype(np.float32, copy=False)  # [h*w, A]
         if project_channels is not None:
             T = project_channels(T)
-        C = None if direct else ref @ T.T  # [q, h*w] pixel-to-pixel cosines
+        if search == "candidates":
+            scores_of, pixels_of, column_of = cand.frame(T)
+            C = None
+        else:
+            C = None if direct else ref @ T.T  # [q, h*w] pixel-to-pixel cosines
         for s in range(0, n, chunk):
             e = min(s + chunk, n)
-            # [c, h*w] unnormalised vertex scores
-            S = a[s:e] @ T.T if direct else np.asarray(Wv[s:e] @ C)
-            best = np.argmax(S, axis=1)
-            bx, by = best % w, best // w
             rows = np.arange(e - s)
-            smax = S[rows, best]
+            if search == "candidates":
+                S = scores_of(s, e)  # [c, |U|] exact scores over the candidate pixels
+                arg = np.argmax(S, axis=1)
+                best, smax = pixels_of[arg], S[rows, arg]
+            else:
+                # [c, h*w] unnormalised vertex scores
+                S = a[s:e] @ T.T if direct else np.asarray(Wv[s:e] @ C)
+                best = np.argmax(S, axis=1)
+                smax = S[rows, best]
+            bx, by = best % w, best // w
             # 3x3 soft-argmax around the integer maximum (cosine units / temperature)
             nx = np.clip(bx[:, None] + offsets[None, :, 0], 0, w - 1)
             ny = np.clip(by[:, None] + offsets[None, :, 1], 0, h - 1)
-            nb = S[rows[:, None], ny * w + nx] / a_norm[s:e, None]
+            if search == "candidates":  # the neighbours are in the candidate set by construction
+                nb = S[rows[:, None], column_of[ny * w + nx]] / a_norm[s:e, None]
+            else:
+                nb = S[rows[:, None], ny * w + nx] / a_norm[s:e, None]
             wts = np.exp((nb - nb.max(axis=1, keepdims=True)) / temperature)
             wts /= wts.sum(axis=1, keepdims=True)
             uv[l, s:e, 0] = np.sum(wts * nx, axis=1) + 0.5
             uv[l, s:e, 1] = np.sum(wts * ny, axis=1) + 0.5
             cos[l, s:e] = smax / a_norm[s:e]
             # backward match of each matched target pixel: its best reference support pixel
-            q = np.argmax(ref @ T[best].T if direct else C[:, best], axis=0)
+            if C is not None:
+                q = np.argmax(C[:, best], axis=0)
+            else:  # exact, once per distinct matched pixel
+                ub, inv = np.unique(best, return_inverse=True)
+                q = np.argmax(ref @ T[ub].T, axis=0)[inv]
             fb[l, s:e] = np.linalg.norm(sup_xy[q] - xy[s:e], axis=1)
     weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
     weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information
     return Matches(idx, uv, weight, cos, fb, uv_ref)
+
+
+class _CandidateSearch:
+    """Candidate target pixels of one frame, then exact vertex scores over them.
+
+    ref: [q, A] unit features of the reference support; fp: [f] indices (into the support) of
+    the footprint pixels the vertices sample; Wv_fp: [n, f] the vertices' bilinear weights on
+    them; a: [n, A] the vertex features; size: (h, w) of the feature map; margin: keep target
+    pixels scoring within this of a footprint pixel's best; search_channels: dimension of the
+    approximate scores (the footprint's principal directions; exact when A <= 2 * it).
+    """
+
+    def __init__(self, ref, fp, Wv_fp, a, size, margin, search_channels):
+        self.ref_fp = np.ascontiguousarray(ref[fp])  # [f, A]
+        self.Wv_fp, self.a, self.size, self.margin = Wv_fp, a, size, float(margin)
+        A = ref.shape[1]
+        self.basis = None
+        if A > 2 * search_channels:
+            r64 = self.ref_fp.astype(np.float64)
+            _, vecs = np.linalg.eigh(r64.T @ r64)  # ascending eigenvalues
+            self.basis = np.ascontiguousarray(vecs[:, ::-1][:, :search_channels]).astype(np.float32)
+            self.ref_k = self.ref_fp @ self.basis  # [f, k]
+        # pixel route (footprint scores mixed by the sparse weights) or direct (n A per pixel)
+        n, f = Wv_fp.shape
+        self.direct = n * A <= f * A + 8 * Wv_fp.nnz
+
+    def frame(self, T):
+        """T [h*w, A] unit target features -> (scores(s, e) -> [e - s, |U|] exact scores of
+        vertices s:e at the candidate pixels, U [|U|] the candidate pixel indices, column [h*w]
+        the column of each pixel in U (-1 outside))."""
+        h, w = self.size
+        if self.basis is None:
+            approx = self.ref_fp @ T.T  # [f, h*w]
+        else:
+            approx = self.ref_k @ (T @ self.basis).T
+        keep = (approx >= approx.max(axis=1, keepdims=True) - self.margin).any(axis=0)
+        # with the 8-neighbours, so the soft-argmax window of any maximum is in the set
+        U = np.flatnonzero(_dilate(keep.reshape(h, w), 1).ravel())
+        column = np.full(h * w, -1, dtype=np.int64)
+        column[U] = np.arange(len(U))
+        TU = T[U]  # [|U|, A]
+        if self.direct:
+            return (lambda s, e: self.a[s:e] @ TU.T), U, column
+        C = self.ref_fp @ TU.T  # [f, |U|] exact footprint scores
+        return (lambda s, e: np.asarray(self.Wv_fp[s:e] @ C)), U, column
 
 
 def _n_frames(unit_frames) -> int:

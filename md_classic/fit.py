@@ -246,7 +246,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         smooth_options: SmoothOptions | None = None,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
-        njf_handles: int | None = None, match_channels: int | None = None) -> FitResult:
+        njf_handles: int | None = None, match_channels: int | None = None,
+        match_search: str = "candidates") -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -272,6 +273,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     parameter set either way.
     match_channels: optional channel compression of the matching search (PCA of the
     reference footprint's features; off by default, see README for its measured effect).
+    match_search: ``"candidates"`` (default: exact scores over the target pixels an approximate
+    search keeps, see :func:`~md_classic.correspond.match_vertices`) or ``"exact"`` (every
+    pixel at full channels; the same matches up to rare near-ties, slower).
     """
     t_start = time.perf_counter()
     timings = {}
@@ -285,6 +289,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         weights = LossWeights.from_dict(weights)
     if njf_handles is not None and int(njf_handles) < 0:
         raise InputError(None, f"njf_handles must be >= 0 (0 = per-face Jacobians), got {njf_handles}")
+    if match_search not in ("candidates", "exact"):
+        raise InputError(None, f"match_search must be 'candidates' or 'exact', got {match_search!r}")
     if match_channels is not None and int(match_channels) < 1:
         raise InputError(None, f"match_channels must be >= 1 (or None for the exact search), got {match_channels}")
     prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
@@ -302,7 +308,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     t = time.perf_counter()
     # Matches serve the correspondence fit and, for every fit, the quality signal.
     matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
-                             reference_frame, channels=match_channels)
+                             reference_frame, channels=match_channels, search=match_search)
     timings["matching"] = time.perf_counter() - t
     if match_channels:
         extra["match_channels"] = int(match_channels)

@@ -114,3 +114,29 @@ def test_fused_reprojection_term_equals_the_composed_path(case, robust):
     err = check_vjp(lambda x: np.array(reprojection_term(x, cam, tgt, wgt, robust, 1.0)[0]),
                     lambda x, gg: float(gg) * reprojection_term(x, cam, tgt, wgt, robust, 1.0)[1], [X])
     assert err < 1e-6
+
+
+@pytest.mark.parametrize("channels", [8, 96])
+def test_candidate_search_equals_the_exact_search(channels):
+    # 8 channels: candidates ranked by the exact footprint scores; 96 (> 2 x 32): ranked in
+    # the footprint's principal subspace, then rescored exactly.
+    case = make_case(n_frames=4, feature_size=(44, 80), n_channels=channels, noise=0.02, amplitude=1.2, seed=3)
+    vis, cam, frames = _setup(case)
+    exact = match_vertices(case.vertices, vis, cam, frames, 0, search="exact")
+    cand = match_vertices(case.vertices, vis, cam, frames, 0)  # the default search
+    same = np.all(np.abs(exact.uv - cand.uv) < 1e-4, axis=-1)
+    assert same.mean() > 0.999
+    np.testing.assert_allclose(cand.cos[same], exact.cos[same], atol=1e-5)
+    np.testing.assert_array_equal(cand.weight > 0, exact.weight > 0)
+
+
+def test_candidate_search_with_a_zero_margin_still_finds_good_matches(case):
+    # the margin only widens the candidate set: at 0 each footprint pixel keeps just its own
+    # best target pixel (and neighbours), which must still track the motion
+    vis, cam, frames = _setup(case)
+    m = match_vertices(case.vertices, vis, cam, frames, 0, margin=0.0)
+    true_uv, _ = project(case.gt_frames[2][m.vertices], cam)
+    kept = m.weight[2] > 0
+    assert np.median(np.linalg.norm(m.uv[2][kept] - true_uv[kept], axis=1)) < 0.5
+    with pytest.raises(ValueError, match="search"):
+        match_vertices(case.vertices, vis, cam, frames, 0, search="fast")
