@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--match-search", choices=["candidates", "exact"], default="candidates",
                    help="matching search: exact scores over approximate candidates (default) or "
                         "every pixel at full channels (slower, same matches up to near-ties)")
+    f.add_argument("--fit-vertices", type=int, default=-1,
+                   help="correspondence fit over at most N vertices spread by farthest-point sampling "
+                        "(faster on dense meshes; 0 = all; default: see README for the measured effect)")
     f.add_argument("--max-vertices", type=int, default=8000, help="decimate above this (default 8000)")
     f.add_argument("--stages", type=int, default=4, help="curriculum stages (default 4)")
     f.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per frozen-face solve")
@@ -109,7 +112,8 @@ def _run_fit(args) -> int:
                  reference_frame=args.reference_frame, image_size=size, weights=args.weights,
                  n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
                  backend=args.backend, progress=not args.quiet, njf_handles=args.njf_handles,
-                 match_channels=args.match_channels, match_search=args.match_search)
+                 match_channels=args.match_channels, match_search=args.match_search,
+                 fit_vertices=None if args.fit_vertices == 0 else args.fit_vertices)
     result.save(args.out, fps=args.fps, preview=not args.no_preview)
     print(f"md-classic: {len(result.vertices)} frames, loss {result.loss:.5f} "
           f"(render {result.terms.get('render', float('nan')):.5f}), mean fit error "

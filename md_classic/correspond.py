@@ -44,6 +44,16 @@ class Matches:
     fb_error: np.ndarray
     reference_uv: np.ndarray
 
+    def subset(self, rows: np.ndarray) -> "Matches":
+        """The matches of the vertices among ``rows`` [n'] (mesh indices), renumbered to their
+        positions in rows (for an objective over a :meth:`vertex_subset` of the model)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        pos = np.full(max(int(rows.max(initial=-1)), int(self.vertices.max(initial=-1))) + 1, -1, np.int64)
+        pos[rows] = np.arange(len(rows))
+        keep = np.flatnonzero(pos[self.vertices] >= 0)
+        return Matches(pos[self.vertices[keep]], self.uv[:, keep], self.weight[:, keep], self.cos[:, keep],
+                       self.fb_error[:, keep], self.reference_uv[keep])
+
     def stats(self) -> list[dict]:
         """Per-frame match statistics: share of vertices kept, median cosine and fb error."""
         out = []

@@ -32,6 +32,7 @@ OBJECTIVES = ("correspondence", "correspondence+render", "reference")
 # camera are genuine depth motion, which the stronger prior suppressed).
 RIG_CORRESPONDENCE_DEPTH_WEIGHT = 0.3
 DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measured, README
+DEFAULT_FIT_VERTICES = None  # correspondence fits over at most this many vertices (None: all)
 
 
 @dataclass
@@ -247,7 +248,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
         njf_handles: int | None = None, match_channels: int | None = None,
-        match_search: str = "candidates") -> FitResult:
+        match_search: str = "candidates", fit_vertices: int | None = -1) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -273,6 +274,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     parameter set either way.
     match_channels: optional channel compression of the matching search (PCA of the
     reference footprint's features; off by default, see README for its measured effect).
+    fit_vertices: correspondence objectives: evaluate the match and depth terms on at most this
+    many vertices, spread over the surface by farthest-point sampling (None: all; -1: the
+    default ``DEFAULT_FIT_VERTICES``). The result poses the whole mesh either way.
     match_search: ``"candidates"`` (default: exact scores over the target pixels an approximate
     search keeps, see :func:`~md_classic.correspond.match_vertices`) or ``"exact"`` (every
     pixel at full channels; the same matches up to rare near-ties, slower).
@@ -289,6 +293,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         weights = LossWeights.from_dict(weights)
     if njf_handles is not None and int(njf_handles) < 0:
         raise InputError(None, f"njf_handles must be >= 0 (0 = per-face Jacobians), got {njf_handles}")
+    if fit_vertices is not None and fit_vertices != -1 and int(fit_vertices) < 1:
+        raise InputError(None, f"fit_vertices must be >= 1 (or None for all vertices), got {fit_vertices}")
     if match_search not in ("candidates", "exact"):
         raise InputError(None, f"match_search must be 'candidates' or 'exact', got {match_search!r}")
     if match_channels is not None and int(match_channels) < 1:
@@ -327,7 +333,15 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         if weights is None and model != "njf":
             corr_weights = LossWeights(depth=RIG_CORRESPONDENCE_DEPTH_WEIGHT)
             extra["correspondence_weights"] = asdict(corr_weights)
-        corr = CorrespondenceObjective(fit_model, cam_feat, matches, corr_weights, match_weight=match_weight,
+        n_fit = DEFAULT_FIT_VERTICES if fit_vertices == -1 else fit_vertices
+        obj_model, obj_matches = fit_model, matches
+        if n_fit is not None and 0 < int(n_fit) < len(V_fit) and not isometry_weight:
+            from .models.njf_handles import farthest_point_sampling
+
+            rows = np.sort(farthest_point_sampling(V_fit, int(n_fit)))
+            obj_model, obj_matches = fit_model.vertex_subset(rows), matches.subset(rows)
+            extra["fit_vertices"] = int(len(rows))
+        corr = CorrespondenceObjective(obj_model, cam_feat, obj_matches, corr_weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         if fit_model is not anim:  # back to the full per-face NJF parameters

@@ -101,6 +101,24 @@ def sample_bilinear_align_corners(feature_map: np.ndarray, uv: np.ndarray,
     return np.asarray(out).astype(np.float32)
 
 
+def row_kron(A: sp.csr_matrix, B: sp.csr_matrix) -> sp.csr_matrix:
+    """Row-wise Kronecker product: A [n, p], B [n, q] (CSR) -> [n, p*q] with row i = A_i kron B_i.
+
+    (sp.kron(X, Y)[rows] for rows (y, x) equals row_kron(X[ys], Y[xs]) without building the
+    whole [P*Q, p*q] product.)
+    """
+    n, q = A.shape[0], B.shape[1]
+    na, nb = np.diff(A.indptr), np.diff(B.indptr)
+    cnt = na * nb
+    rows = np.repeat(np.arange(n), cnt)
+    t = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # pair index within row
+    nb_r = np.repeat(nb, cnt)
+    ia = np.repeat(A.indptr[:-1], cnt) + t // nb_r
+    ib = np.repeat(B.indptr[:-1], cnt) + t % nb_r
+    return sp.csr_matrix((A.data[ia] * B.data[ib], (rows, A.indices[ia] * q + B.indices[ib])),
+                         shape=(n, A.shape[1] * q))
+
+
 def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndarray:
     """Background map B_A: [h, w, A] from the reference features [h, w, A] and footprint [H, W].
 
@@ -120,7 +138,10 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
     # Without filling: (Dh Uh) ref (Dw Uw)^T per channel, as two plain BLAS products
     # (rows along h on the [h, w*A] view, then Pw broadcast over the h slices).
     Ph, Pw = (Dh @ Uh).toarray(), (Dw @ Uw).toarray()  # [h, h], [w, w]
-    out = np.matmul(Pw, (Ph @ ref.reshape(h, w * A)).reshape(h, w, A)).reshape(h * w, A)
+    # (Pw applied along w as one [w, w] x [w, h*A] product: a broadcast np.matmul over the
+    # h slices was ~40x slower, measured.)
+    tmp = (Ph @ ref.reshape(h, w * A)).reshape(h, w, A).transpose(1, 0, 2).reshape(w, h * A)
+    out = (Pw @ tmp).reshape(w, h, A).transpose(1, 0, 2).reshape(h * w, A)
     ys, xs = np.nonzero(footprint)
     if len(ys):
         # Filling replaces the upsampled value on each footprint pixel by the mean, so
@@ -128,8 +149,8 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
         # Dn = (Dh kron Dw) are the separable resizes as sparse [H*W, h*w] / [h*w, H*W]
         # maps, kept at the footprint's video pixels; no [footprint, A] intermediate.
         fp = ys * W + xs
-        Up = sp.kron(Uh, Uw, format="csr")[fp]  # [n, h*w]
-        Dn = sp.kron(Dh, Dw, format="csc")[:, fp]  # [h*w, n]
+        Up = row_kron(Uh.tocsr()[ys], Uw.tocsr()[xs])  # [n, h*w] = (Uh kron Uw)[fp]
+        Dn = row_kron(Dh.T.tocsr()[ys], Dw.T.tocsr()[xs]).T.tocsr()  # [h*w, n] = (Dh kron Dw)[:, fp]
         out -= (Dn @ Up) @ ref.reshape(h * w, A) - mean * np.asarray(Dn.sum(axis=1))
     return out.reshape(h, w, A).astype(np.float32)
 

@@ -248,3 +248,18 @@ def test_njf_handle_and_match_channel_options(inputs, tmp_path, capsys):
     capsys.readouterr()
     assert run(base + ["--out", tmp_path / "bad", "--njf-handles", "-1"]) == 2
     assert "njf_handles must be >= 0" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_fit_vertices_and_match_search_options(inputs, tmp_path, capsys):
+    """--fit-vertices N fits over N farthest-point-sampled vertices (reported) and still poses
+    the whole mesh; --match-search exact runs the full search; bad values are input errors."""
+    case, p = inputs
+    base = ["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"], "--no-preview", "--quiet"]
+    assert run(base + ["--out", tmp_path / "s", "--fit-vertices", "150", "--match-search", "exact"]) == 0
+    rep = json.loads((tmp_path / "s" / "report.json").read_text())
+    assert rep["fit_vertices"] == 150
+    r = np.load(tmp_path / "s" / "result.npz")
+    assert r["vertices"].shape[1] == len(case.vertices)
+    capsys.readouterr()
+    assert run(base + ["--out", tmp_path / "bad", "--fit-vertices", "-3"]) == 2
+    assert "fit_vertices must be >= 1" in capsys.readouterr().err and not (tmp_path / "bad").exists()

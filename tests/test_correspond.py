@@ -140,3 +140,15 @@ def test_candidate_search_with_a_zero_margin_still_finds_good_matches(case):
     assert np.median(np.linalg.norm(m.uv[2][kept] - true_uv[kept], axis=1)) < 0.5
     with pytest.raises(ValueError, match="search"):
         match_vertices(case.vertices, vis, cam, frames, 0, search="fast")
+
+
+def test_matches_subset_renumbers_to_the_rows(case):
+    vis, cam, frames = _setup(case)
+    m = match_vertices(case.vertices, vis, cam, frames, 0)
+    rows = np.sort(np.random.default_rng(0).choice(len(case.vertices), 200, replace=False))
+    sub = m.subset(rows)
+    inside = np.isin(m.vertices, rows)
+    assert len(sub.vertices) == inside.sum()
+    np.testing.assert_array_equal(rows[sub.vertices], m.vertices[inside])
+    np.testing.assert_array_equal(sub.uv, m.uv[:, inside])
+    np.testing.assert_array_equal(sub.weight, m.weight[:, inside])

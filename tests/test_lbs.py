@@ -255,6 +255,40 @@ def test_skinning_matrix_path_equals_blended_transforms():
     np.testing.assert_allclose(skin_with_matrix_vjp(S.T.tocsr(), g), g_G, atol=1e-12)
     err = check_vjp(lambda G_: skin_with_matrix(S, G_), lambda G_, g_: skin_with_matrix_vjp(S.T.tocsr(), g_), [G])
     assert err < TOL
+    # the dense form of the matrix (used up to DENSE_SKIN_ENTRIES) gives the same numbers
+    Sd = S.toarray()
+    np.testing.assert_allclose(skin_with_matrix(Sd, G), skin_with_matrix(S, G), atol=1e-12)
+    np.testing.assert_allclose(skin_with_matrix_vjp(np.ascontiguousarray(Sd.T), g), g_G, atol=1e-12)
+
+
+def test_sparse_and_dense_skinning_models_agree(monkeypatch):
+    import md_classic.models.lbs as lbs_mod
+
+    rng = np.random.default_rng(21)
+    params = 0.3 * rng.standard_normal((3, _rig(np.random.default_rng(5)).n_params))
+    g = rng.standard_normal((3, 40, 3))
+    dense = _rig(np.random.default_rng(5))
+    monkeypatch.setattr(lbs_mod, "DENSE_SKIN_ENTRIES", 0)
+    sparse = _rig(np.random.default_rng(5))
+    assert isinstance(dense._skin_matrix()[0], np.ndarray) and not isinstance(sparse._skin_matrix()[0], np.ndarray)
+    np.testing.assert_allclose(dense.vertices(params), sparse.vertices(params), atol=1e-12)
+    np.testing.assert_allclose(dense.vertices_vjp(params, g), sparse.vertices_vjp(params, g), atol=1e-12)
+
+
+@pytest.mark.parametrize("posedirs", [False, True])
+def test_vertex_subset_poses_only_those_rows(posedirs):
+    from md_classic.models.base import VertexSubsetModel
+
+    rng = np.random.default_rng(22)
+    m = _rig(rng, posedirs=posedirs)
+    rows = np.array([3, 0, 17, 39, 8])
+    params = 0.3 * rng.standard_normal((2, m.n_params))
+    for sub in (m.vertex_subset(rows), VertexSubsetModel(m, rows)):
+        np.testing.assert_allclose(sub.vertices(params), m.vertices(params)[:, rows], atol=1e-12)
+        np.testing.assert_allclose(sub.rest_vertices, m.rest_vertices[rows], atol=1e-12)
+        assert check_vjp(sub.vertices, sub.vertices_vjp, [params]) < TOL
+        assert sub.faces.size == 0 or sub.faces.max() < len(rows)
+    assert m.vertices(params).shape[1] == 40  # the full rig is untouched
 
 
 @pytest.mark.parametrize("posedirs", [False, True])

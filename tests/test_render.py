@@ -53,3 +53,32 @@ def test_reprojection_visibility_and_features():
     assert np.allclose(Rc.vertex_features[Rc.visible_vertices], 0.5, atol=1e-6)
     # background of a constant map filled with its own mean stays constant
     assert np.allclose(Rc.background, 0.5, atol=1e-6)
+
+
+def test_background_features_equal_the_filled_resize_definition():
+    # resize_down(fill(resize_up(ref), footprint, mean of the upsampled map)), built densely
+    from md_classic.reproject import background_features, resize_matrix
+
+    rng = np.random.default_rng(4)
+    h, w, A, H, W = 6, 10, 3, 24, 40
+    ref = rng.standard_normal((h, w, A))
+    footprint = np.zeros((H, W), bool)
+    footprint[5:17, 8:30] = True
+    footprint[20, 3] = True
+    Uh, Uw = resize_matrix(h, H).toarray(), resize_matrix(w, W).toarray()
+    Dh, Dw = resize_matrix(H, h).toarray(), resize_matrix(W, w).toarray()
+    up = np.einsum("Yy,yxa,Xx->YXa", Uh, ref, Uw)
+    up[footprint] = up.mean()
+    want = np.einsum("yY,YXa,xX->yxa", Dh, up, Dw)
+    np.testing.assert_allclose(background_features(ref.astype(np.float32), footprint), want, atol=1e-5)
+
+
+def test_row_kron_is_the_kron_rows():
+    import scipy.sparse as sp
+
+    from md_classic.reproject import resize_matrix, row_kron
+
+    X, Y = resize_matrix(5, 13).tocsr(), resize_matrix(7, 11).tocsr()
+    ys, xs = np.array([0, 3, 12, 12, 6]), np.array([10, 0, 4, 5, 5])
+    want = sp.kron(X, Y, format="csr")[ys * 11 + xs].toarray()
+    np.testing.assert_allclose(row_kron(X[ys], Y[xs]).toarray(), want, atol=1e-15)

@@ -67,6 +67,46 @@ class AnimationModel:
         """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P]."""
         raise NotImplementedError
 
+    def vertex_subset(self, rows: np.ndarray) -> "AnimationModel":
+        """The same parameters posing only the vertices ``rows`` [n] (in that order).
+
+        The generic version poses the whole mesh and slices; models whose posing is per vertex
+        (LBS) override it to pose only the rows.
+        """
+        return VertexSubsetModel(self, rows)
+
+
+def _subset_faces(faces: np.ndarray, rows: np.ndarray, n_vertices: int) -> np.ndarray:
+    """The faces [m, 3] with all three corners in ``rows``, renumbered to positions in rows."""
+    pos = np.full(n_vertices, -1, dtype=np.int64)
+    pos[rows] = np.arange(len(rows))
+    f = pos[np.asarray(faces)]
+    return f[(f >= 0).all(axis=1)].astype(np.int32)
+
+
+class VertexSubsetModel(AnimationModel):
+    """``model`` restricted to the vertices ``rows`` [n]: vertices(p) = model.vertices(p)[:, rows].
+
+    Same parameters, groups and p_init; faces are those with all corners among the rows.
+    """
+
+    def __init__(self, model: AnimationModel, rows: np.ndarray):
+        self.base = model
+        self.rows = np.asarray(rows, dtype=np.int64)
+        self.name = model.name
+        self.jacobian_group = model.jacobian_group
+        self.groups, self.p_init = model.groups, model.p_init
+        self.rest_vertices = np.asarray(model.rest_vertices)[self.rows]
+        self.faces = _subset_faces(model.faces, self.rows, len(model.rest_vertices))
+
+    def vertices(self, params):
+        return self.base.vertices(params)[:, self.rows]
+
+    def vertices_vjp(self, params, g_vertices):
+        g = np.zeros((len(params),) + np.shape(self.base.rest_vertices))
+        g[:, self.rows] = g_vertices  # rows are distinct
+        return self.base.vertices_vjp(params, g)
+
 
 class LastCall:
     """``fn(x)`` remembered for the last ``x`` (an array; compared by value).

@@ -25,13 +25,14 @@ the tree, so all joints on one level are handled in one batched matmul.
 """
 from __future__ import annotations
 
+import copy
 from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
 
 from md_classic.errors import InputError
-from md_classic.models.base import AnimationModel, LastCall, ParamGroup
+from md_classic.models.base import AnimationModel, LastCall, ParamGroup, _subset_faces
 from md_classic.rotation import axis_angle_to_matrix, axis_angle_to_matrix_vjp
 
 # The torch code multiplies the learnt translation by 0.1 (a step-size rescaling).
@@ -310,6 +311,8 @@ def linear_blend_skinning_vjp(vertices: np.ndarray, weights, transforms: np.ndar
     return g_v, g_G
 
 
+DENSE_SKIN_ENTRIES = 4_000_000  # 32 MB of float64: e.g. 32k vertices x 30 joints
+
 def skinning_matrix(vertices: np.ndarray, weights) -> sp.csr_matrix:
     """The skinning of fixed bind vertices as one sparse matrix [N, 4J].
 
@@ -326,8 +329,8 @@ def skinning_matrix(vertices: np.ndarray, weights) -> sp.csr_matrix:
     return sp.csr_matrix((vals, (rows, cols)), shape=(W.shape[0], 4 * W.shape[1]))
 
 
-def skin_with_matrix(S: sp.csr_matrix, transforms: np.ndarray) -> np.ndarray:
-    """:func:`linear_blend_skinning` through :func:`skinning_matrix`: S [N, 4J],
+def skin_with_matrix(S, transforms: np.ndarray) -> np.ndarray:
+    """:func:`linear_blend_skinning` through :func:`skinning_matrix`: S [N, 4J] (sparse or dense),
     transforms [L, J, 3, 4] -> [L, N, 3]."""
     G = np.asarray(transforms, dtype=np.float64)
     L, J = G.shape[:2]
@@ -335,8 +338,8 @@ def skin_with_matrix(S: sp.csr_matrix, transforms: np.ndarray) -> np.ndarray:
     return np.asarray(S @ flat).reshape(-1, L, 3).transpose(1, 0, 2)
 
 
-def skin_with_matrix_vjp(S_T: sp.csr_matrix, g: np.ndarray) -> np.ndarray:
-    """VJP of :func:`skin_with_matrix` w.r.t. the transforms: S_T = S^T [4J, N] (CSR),
+def skin_with_matrix_vjp(S_T, g: np.ndarray) -> np.ndarray:
+    """VJP of :func:`skin_with_matrix` w.r.t. the transforms: S_T = S^T [4J, N] (CSR or dense),
     g [L, N, 3] -> [L, J, 3, 4]."""
     g = np.asarray(g, dtype=np.float64)
     L, N = g.shape[:2]
@@ -529,6 +532,23 @@ class LBSModel(AnimationModel):
     def n_joints(self) -> int:
         return int(self.parents.shape[0])
 
+    def vertex_subset(self, rows: np.ndarray) -> "LBSModel":
+        """This rig posing only the vertices ``rows`` [n]: the per-vertex data (bind vertices,
+        skin weights, blend shapes) are sliced, so an evaluation costs n / N of the mesh's."""
+        rows = np.asarray(rows, dtype=np.int64)
+        sub = copy.copy(self)
+        sub._forward_last = LastCall(sub._forward_uncached)
+        sub._skin_cache = None
+        sub.bind_vertices = self.bind_vertices[rows]
+        sub.skin_joints, sub.skin_weights = self.skin_joints[rows], self.skin_weights[rows]
+        sub.weights = self.weights[rows]
+        for name in ("posedirs", "exprdirs"):
+            if getattr(self, name, None) is not None:
+                setattr(sub, name, getattr(self, name)[rows])
+        sub.rest_vertices = self.rest_vertices[rows]
+        sub.faces = _subset_faces(self.faces, rows, len(self.rest_vertices))
+        return sub
+
     # -- parameters -----------------------------------------------------------------------
 
     def _split(self, params):
@@ -584,10 +604,16 @@ class LBSModel(AnimationModel):
         return self.posedirs is not None
 
     def _skin_matrix(self):
-        """(S [N, 4J], S^T) of the fixed bind vertices (:func:`skinning_matrix`), built once."""
+        """(S [N, 4J], S^T) of the fixed bind vertices (:func:`skinning_matrix`), built once;
+        dense arrays up to DENSE_SKIN_ENTRIES entries (a dense product runs ~5x faster than
+        the sparse one at SMPL's size, benchmarks/speed.py), sparse beyond."""
         if self._skin_cache is None:
             S = skinning_matrix(self.bind_vertices, self.weights)
-            self._skin_cache = (S, S.T.tocsr())
+            if S.shape[0] * S.shape[1] <= DENSE_SKIN_ENTRIES:
+                S = S.toarray()
+                self._skin_cache = (S, np.ascontiguousarray(S.T))
+            else:
+                self._skin_cache = (S, S.T.tocsr())
         return self._skin_cache
 
     def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
