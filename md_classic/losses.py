@@ -36,6 +36,9 @@ def _sign(x):
     return np.sign(x)
 
 
+DEPTH_KINK_TOL = 1e-9  # fitting-frame units (unit-sized mesh): far above rounding, far below motion
+
+
 def depth_loss(view_z: np.ndarray, reference_delta: np.ndarray, weight: float) -> float:
     """``w * mean_{l,n} |(mean_n z^l - z^l_n) - (mean_n z^0 - z^0_n)|``.
 
@@ -51,7 +54,12 @@ def depth_loss_vjp(view_z: np.ndarray, reference_delta: np.ndarray, weight: floa
     """Gradient of :func:`depth_loss` w.r.t. ``view_z``: [L, N]."""
     L, N = view_z.shape
     delta = view_z.mean(axis=1, keepdims=True) - view_z
-    s = g * weight * _sign(delta - reference_delta) / (L * N)
+    d = delta - reference_delta
+    # Subgradient 0 within DEPTH_KINK_TOL of the kink, not only at exactly 0: at p_init every
+    # vertex sits on the kink, and whether d comes out as 0 or +-1e-17 depends on how a BLAS
+    # kernel happened to round (frame count, dense or sparse skinning), which sent otherwise
+    # identical fits down different paths (tests/test_fit_rigs.py, the cm/m check).
+    s = g * weight * np.where(np.abs(d) > DEPTH_KINK_TOL, _sign(d), 0.0) / (L * N)
     # delta_n = mean(z) - z_n: d/dz_m = 1/N - [n == m]
     return s.sum(axis=1, keepdims=True) / N - s
 

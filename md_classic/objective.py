@@ -315,8 +315,9 @@ class CorrespondenceObjective:
             self._pairs = (key, (li, self.matches.vertices[ni], self.matches.uv[frames][li, ni], w[li, ni]))
         return self._pairs[1]
 
-    def _match_term(self, V, frames, grad):
-        """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V."""
+    def _match_term(self, V, frames, grad, gV=None):
+        """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V; the
+        gradient is added into ``gV`` when given (saves a full-size temporary)."""
         from .correspond import reprojection_term
 
         li, vi, tgt, wgt = self._window_matches(frames)
@@ -324,8 +325,9 @@ class CorrespondenceObjective:
         value *= self.match_weight
         if not grad:
             return value, None
-        gV = np.zeros_like(V)
-        gV[li, vi] = self.match_weight * g  # (frame, vertex) pairs are unique
+        if gV is None:
+            gV = np.zeros(V.shape)
+        gV[li, vi] += self.match_weight * g  # (frame, vertex) pairs are unique
         return value, gV
 
     def _regularizer_terms(self, P, V, grad):
@@ -356,15 +358,15 @@ class CorrespondenceObjective:
         frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
         P = params[frames]
         V = self.model.vertices(P)
-        match, gV_match = self._match_term(V, frames, grad)
-        terms, gV_reg, gP_reg = self._regularizer_terms(P, V, grad)
+        terms, gV, gP_reg = self._regularizer_terms(P, V, grad)
+        match, gV = self._match_term(V, frames, grad, gV)  # adds into the regularisers' dL/dV
         terms = {"matches": match, **terms}
         value = float(sum(terms.values()))
         self.n_evaluations += 1
         if not grad:
             return value, None, terms
         G = np.zeros_like(params, dtype=np.float64)
-        G[frames] = self.model.vertices_vjp(P, gV_match + gV_reg) + gP_reg
+        G[frames] = self.model.vertices_vjp(P, gV) + gP_reg
         return value, G, terms
 
 

@@ -595,8 +595,21 @@ class LBSModel(AnimationModel):
         if self._vertex_grad_needed:
             x = linear_blend_skinning(f["v"], self.weights, f["G"])
         else:
-            x = skin_with_matrix(self._skin_matrix()[0], f["G"])
+            S = self._skin_matrix()[0]
+            if isinstance(S, np.ndarray):  # dense, with the affine column: one product
+                return self._skin_affine(S, f["G"], f["tr"])
+            x = skin_with_matrix(S, f["G"])
         return self.scale * x + self.offset + TRANSLATION_SCALE * f["tr"][:, None, :]
+
+    def _skin_affine(self, S_ext, G, tr):
+        """scale * skin(G) + offset + 0.1 tr as one product with S_ext = [S | 1] [N, 4J + 1]:
+        the scale is folded into the transforms and the per-frame shift into the last row, so
+        no further passes over the [L, N, 3] result are needed. -> [L, N, 3] (a view)."""
+        L, J = G.shape[:2]
+        flat = np.empty((4 * J + 1, 3 * L))
+        flat[:4 * J] = (self.scale * G).transpose(1, 3, 0, 2).reshape(4 * J, 3 * L)
+        flat[4 * J] = (self.offset + TRANSLATION_SCALE * np.asarray(tr)).ravel()
+        return (S_ext @ flat).reshape(-1, L, 3).transpose(1, 0, 2)
 
     @property
     def _vertex_grad_needed(self) -> bool:
@@ -609,8 +622,8 @@ class LBSModel(AnimationModel):
         the sparse one at SMPL's size, benchmarks/speed.py), sparse beyond."""
         if self._skin_cache is None:
             S = skinning_matrix(self.bind_vertices, self.weights)
-            if S.shape[0] * S.shape[1] <= DENSE_SKIN_ENTRIES:
-                S = S.toarray()
+            if S.shape[0] * S.shape[1] <= DENSE_SKIN_ENTRIES:  # plus the affine column
+                S = np.concatenate([S.toarray(), np.ones((S.shape[0], 1))], axis=1)
                 self._skin_cache = (S, np.ascontiguousarray(S.T))
             else:
                 self._skin_cache = (S, S.T.tocsr())
@@ -624,12 +637,20 @@ class LBSModel(AnimationModel):
         """(dLoss/d(pose and translation params) [L, 3J + 3], dLoss/d bind-space vertices)."""
         f = self._forward(params)
         g = np.asarray(g_vertices, dtype=np.float64)
-        g_tr = TRANSLATION_SCALE * g.sum(axis=1)
-        if self._vertex_grad_needed:
+        S_T = None if self._vertex_grad_needed else self._skin_matrix()[1]
+        if isinstance(S_T, np.ndarray):  # dense [S | 1]^T: transforms and shift in one product
+            L, N = g.shape[:2]
+            flat = S_T @ g.transpose(1, 0, 2).reshape(N, 3 * L)  # [4J + 1, 3L]
+            g_v = None
+            g_G = self.scale * flat[:-1].reshape(-1, 4, L, 3).transpose(2, 0, 3, 1)
+            g_tr = TRANSLATION_SCALE * flat[-1].reshape(L, 3)
+        elif self._vertex_grad_needed:
+            g_tr = TRANSLATION_SCALE * g.sum(axis=1)
             g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g,
                                                  vertices_grad=True)
         else:
-            g_v, g_G = None, skin_with_matrix_vjp(self._skin_matrix()[1], self.scale * g)
+            g_tr = TRANSLATION_SCALE * g.sum(axis=1)
+            g_v, g_G = None, skin_with_matrix_vjp(S_T, self.scale * g)
         g_Rw, g_tw = skinning_transforms_vjp(f["Rw"], f["tw"], self.inverse_bind, g_G)
         g_lin, _ = forward_kinematics_vjp(f["lin"], f["t_loc"], self.parents, g_Rw, g_tw,
                                           self.root_parent)
