@@ -32,6 +32,12 @@ OBJECTIVES = ("correspondence", "correspondence+render", "reference")
 # camera are genuine depth motion, which the stronger prior suppressed).
 RIG_CORRESPONDENCE_DEPTH_WEIGHT = 0.3
 DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measured, README
+# Rigs, correspondence fits: squared second difference of the joint rotations
+# (md_classic.temporal, group "body_pose" only: root motion and orientation keep their genuine
+# accelerations, e.g. a jump's) damps the frame-to-frame jitter noisy matches put into the fit
+# (benchmarks/pose_fitting.py; NJF: none).
+RIG_ACCELERATION_WEIGHT = 0.4
+RIG_ACCELERATION_GROUPS = ("body_pose",)
 
 
 @dataclass
@@ -246,7 +252,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         smooth_options: SmoothOptions | None = None,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
-        njf_handles: int | None = None, match_channels: int | None = None) -> FitResult:
+        njf_handles: int | None = None, match_channels: int | None = None,
+        acceleration_weight: float | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -272,6 +279,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     parameter set either way.
     match_channels: optional channel compression of the matching search (PCA of the
     reference footprint's features; off by default, see README for its measured effect).
+    acceleration_weight: correspondence fits: weight of the temporal acceleration prior on the
+    joint rotations (:mod:`md_classic.temporal`; default ``RIG_ACCELERATION_WEIGHT`` for rigs,
+    0 for NJF).
     """
     t_start = time.perf_counter()
     timings = {}
@@ -321,8 +331,15 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         if weights is None and model != "njf":
             corr_weights = LossWeights(depth=RIG_CORRESPONDENCE_DEPTH_WEIGHT)
             extra["correspondence_weights"] = asdict(corr_weights)
+        accel_weight = acceleration_weight
+        if accel_weight is None:
+            accel_weight = 0.0 if model == "njf" else RIG_ACCELERATION_WEIGHT
+        if accel_weight:
+            extra["acceleration_weight"] = float(accel_weight)
         corr = CorrespondenceObjective(fit_model, cam_feat, matches, corr_weights, match_weight=match_weight,
-                                       isometry_weight=isometry_weight)
+                                       isometry_weight=isometry_weight,
+                                       acceleration_weight=accel_weight,
+                                       acceleration_groups=RIG_ACCELERATION_GROUPS)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         if fit_model is not anim:  # back to the full per-face NJF parameters
             res.params = fit_model.full_params(res.params)

@@ -285,9 +285,13 @@ class CorrespondenceObjective:
 
     def __init__(self, model: AnimationModel, camera: Camera, matches, weights: LossWeights | None = None,
                  match_weight: float = 1.0, robust: str = "huber", scale: float = 1.0,
-                 isometry_weight: float = 0.0):
+                 isometry_weight: float = 0.0, acceleration_weight: float = 0.0,
+                 acceleration_groups=None):
         self.model = model
         self.isometry_weight = float(isometry_weight)
+        # optional temporal prior (md_classic.temporal) on the named groups (None: all)
+        self.acceleration_weight = float(acceleration_weight)
+        self.acceleration_groups = None if acceleration_groups is None else tuple(acceleration_groups)
         self._normals = None
         if self.isometry_weight and model.jacobian_group is not None:
             v, f = model.rest_vertices, model.faces
@@ -332,6 +336,14 @@ class CorrespondenceObjective:
         """The reference regularisers plus the optional NJF isometry prior: (terms, gV, gP)."""
         terms, gV, gP = regularizers(self.model, P, V, self.camera, self.reference_delta,
                                      self.weights, grad)
+        if self.acceleration_weight:
+            from .temporal import acceleration_loss, acceleration_loss_vjp
+
+            agroups = [g for g in self.model.groups
+                       if self.acceleration_groups is None or g.name in self.acceleration_groups]
+            terms["acceleration"] = acceleration_loss(P, agroups, self.acceleration_weight)
+            if grad:
+                gP = gP + acceleration_loss_vjp(P, agroups, self.acceleration_weight)
         if self._normals is not None:
             jgrp = self.model.group(self.model.jacobian_group)
             terms["isometry"] = losses.isometry_loss(P, jgrp, self._normals, self.isometry_weight)
