@@ -33,6 +33,12 @@ OBJECTIVES = ("correspondence", "correspondence+render", "reference")
 RIG_CORRESPONDENCE_DEPTH_WEIGHT = 0.3
 DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measured, README
 DEFAULT_FIT_VERTICES = None  # correspondence fits over at most this many vertices (None: all)
+# Rigs, correspondence fits: squared second difference of the joint rotations
+# (md_classic.losses.acceleration_loss, group "body_pose" only: root motion and orientation keep their genuine
+# accelerations, e.g. a jump's) damps the frame-to-frame jitter noisy matches put into the fit
+# (benchmarks/pose_fitting.py; NJF: none).
+RIG_ACCELERATION_WEIGHT = 0.4
+RIG_ACCELERATION_GROUPS = ("body_pose",)
 
 
 @dataclass
@@ -248,7 +254,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
         njf_handles: int | None = None, match_channels: int | None = None,
-        match_search: str = "candidates", fit_vertices: int | None = -1) -> FitResult:
+        match_search: str = "candidates", fit_vertices: int | None = -1,
+        acceleration_weight: float | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -280,6 +287,9 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     match_search: ``"candidates"`` (default: exact scores over the target pixels an approximate
     search keeps, see :func:`~md_classic.correspond.match_vertices`) or ``"exact"`` (every
     pixel at full channels; the same matches up to rare near-ties, slower).
+    acceleration_weight: correspondence fits: weight of the temporal acceleration prior on the
+    joint rotations (:func:`~md_classic.losses.acceleration_loss`; default ``RIG_ACCELERATION_WEIGHT`` for rigs,
+    0 for NJF).
     """
     t_start = time.perf_counter()
     timings = {}
@@ -341,8 +351,15 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
             rows = np.sort(farthest_point_sampling(V_fit, int(n_fit)))
             obj_model, obj_matches = fit_model.vertex_subset(rows), matches.subset(rows)
             extra["fit_vertices"] = int(len(rows))
+        accel_weight = acceleration_weight
+        if accel_weight is None:
+            accel_weight = 0.0 if model == "njf" else RIG_ACCELERATION_WEIGHT
+        if accel_weight:
+            extra["acceleration_weight"] = float(accel_weight)
         corr = CorrespondenceObjective(obj_model, cam_feat, obj_matches, corr_weights, match_weight=match_weight,
-                                       isometry_weight=isometry_weight)
+                                       isometry_weight=isometry_weight,
+                                       acceleration_weight=accel_weight,
+                                       acceleration_groups=RIG_ACCELERATION_GROUPS)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         if fit_model is not anim:  # back to the full per-face NJF parameters
             res.params = fit_model.full_params(res.params)
