@@ -151,13 +151,22 @@ def _load_inputs(mesh, camera, features, image_size, load_mesh_file=True):
         features_name = None
         if feats.ndim != 4:
             raise InputError(None, f"features must be [L, A, h, w], got shape {list(feats.shape)}")
-        if feats.dtype.kind != "f" or not np.all(np.isfinite(feats)):
+        if feats.dtype.kind != "f" or not _all_finite(feats):
             raise InputError(None, "features must be finite floats")
     _check_layout(feats, cam, features_name)
     if V is None:
         return None, None, mesh_name, cam, normalise, camera_name, feats, features_name
     return (np.asarray(V, np.float64), np.asarray(F, np.int64), mesh_name, cam, normalise,
             camera_name, feats, features_name)
+
+
+def _all_finite(x: np.ndarray) -> bool:
+    """np.isfinite(x).all() without an x-sized boolean temporary: NaN and inf propagate into a
+    float64 sum (which cannot overflow for float16/32 data); only if it is not finite (or the
+    data are float64) is the elementwise check run."""
+    if x.dtype.itemsize < 8 and np.isfinite(np.add.reduce(x.reshape(-1), dtype=np.float64)):
+        return True
+    return bool(all(np.isfinite(f).all() for f in x))
 
 
 def _build_model(model, mesh, V_in, F_in, camera, normalise, max_vertices, betas):

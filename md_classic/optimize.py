@@ -12,12 +12,14 @@ one frame at evenly spaced iterations) becomes a few stages of growing windows.
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
 
+from ._blas_threads import limit_blas_threads
 from .basis import expand, expand_vjp
 from .objective import ReferenceObjective
 from .progress import Progress
@@ -159,6 +161,23 @@ class SmoothOptions:
     time_limit: float | None = None
 
 
+# BLAS threads per pool inside the correspondence fit's loop: its products are small, and the
+# worker pools of numpy's and scipy's two OpenBLAS builds slowed each evaluation 1.7x on this
+# 2-core machine (md_classic/_blas_threads.py; benchmarks/speed.py).
+SMOOTH_BLAS_THREADS = 1
+
+
+def _with_blas_threads(n_of):
+    def wrap(fn):
+        @functools.wraps(fn)
+        def run(*args, **kwargs):
+            with limit_blas_threads(n_of()):
+                return fn(*args, **kwargs)
+        return run
+    return wrap
+
+
+@_with_blas_threads(lambda: SMOOTH_BLAS_THREADS)
 def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None = None,
                     progress: bool = True, start: np.ndarray | None = None) -> OptimizeResult:
     """L-BFGS-B over basis coefficients [K, P] of a smooth objective (no ray casting inside).

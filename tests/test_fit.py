@@ -104,3 +104,27 @@ def test_interrupt_keeps_best_in_correspondence_fit(case, monkeypatch):
     assert r.interrupted and "interrupted" in r.message
     assert np.isfinite(r.extra["correspondence_loss"]) and np.isfinite(r.loss)
     assert np.abs(r.vertices - case.vertices).max() > 1e-4  # moved from the start
+
+
+def test_blas_threads_are_limited_inside_the_smooth_fit_and_restored():
+    from md_classic import optimize
+    from md_classic._blas_threads import blas_thread_counts
+
+    before = blas_thread_counts()
+    seen = []
+
+    class Probe:  # a 1-parameter quadratic that records the pools' sizes when evaluated
+        model = type("M", (), {"p_init": np.zeros(1)})()
+        n_evaluations = 0
+        robust = "huber"
+
+        def value_and_grad(self, params, grad=True):
+            seen.append(blas_thread_counts())
+            v = float(np.sum((params - 1.0) ** 2))
+            return v, 2 * (params - 1.0), {"q": v}
+
+    r = optimize.minimize_smooth(Probe(), np.ones((3, 1)), optimize.SmoothOptions(schedule=(("huber", 5),)),
+                                 progress=False)
+    assert abs(r.params[0, 0] - 1.0) < 1e-6
+    assert seen and all(all(k <= optimize.SMOOTH_BLAS_THREADS for k in c) for c in seen)
+    assert blas_thread_counts() == before
