@@ -159,6 +159,7 @@ class SmoothOptions:
 
     schedule: tuple = (("huber", 150), ("geman_mcclure", 150))
     time_limit: float | None = None
+    ftol: float | None = None  # L-BFGS-B's relative-decrease stop (None: scipy's default)
 
 
 # BLAS threads per pool inside the correspondence fit's loop: its products are small, and the
@@ -225,7 +226,8 @@ def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None 
             state["best_val"], state["best"] = np.inf, None
             try:
                 res = minimize(fun, coeffs.ravel(), jac=True, method="L-BFGS-B", callback=callback,
-                               options={"maxiter": iters, "maxcor": 20})
+                               options={"maxiter": iters, "maxcor": 20,
+                                        **({} if opt.ftol is None else {"ftol": opt.ftol})})
                 coeffs = res.x.reshape(K, P)
             except _TimeUp:
                 coeffs = state["best"].reshape(K, P)
