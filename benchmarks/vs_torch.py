@@ -22,10 +22,26 @@ import os
 import sys
 import time
 
+import numpy as np
+
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from md_classic.reference.compare import _json_default, compare, format_table  # noqa: E402
 from md_classic.synthetic import make_case  # noqa: E402
+
+
+def ground_truth_objective(inputs) -> dict | None:
+    """The exact reference objective of the true motion (NJF: NJFModel.params_from_vertices of
+    the ground-truth vertices in the fitting frame), or None if the fitted mesh differs."""
+    from md_classic.fit import setup_problem
+
+    prob = setup_problem(inputs["mesh"], inputs["camera"], inputs["features"], model="njf")
+    model = prob.built.model
+    gt = np.asarray(inputs["gt_vertices"], np.float64) * prob.built.scale + prob.built.offset
+    if gt.shape[1:] != np.shape(model.rest_vertices):
+        return None  # the mesh was cleaned or decimated for fitting
+    loss, terms = prob.objective.value(model.params_from_vertices(gt))
+    return {"loss": float(loss), "terms": {k: float(v) for k, v in terms.items()}}
 
 
 def main(argv=None) -> dict:
@@ -64,6 +80,8 @@ def main(argv=None) -> dict:
                      gt_vertices=inputs["gt_vertices"], iters=args.iters, lr=args.lr, seed=args.seed,
                      layout=args.layout, threads=args.threads, evaluate_every=args.eval_every,
                      progress=False)
+    if inputs["model"] == "njf":
+        report["ground_truth_objective"] = ground_truth_objective(inputs)
     report["benchmark"] = {"case": label, "case_seconds": t_case,
                            "load_average_before": list(load_before),
                            "load_average_after": list(os.getloadavg()),
@@ -76,6 +94,10 @@ def main(argv=None) -> dict:
 
     write_loss_plot(os.path.join(args.out, stem + ".png"), report)
     print(format_table(report))
+    gt = report.get("ground_truth_objective")
+    if gt:
+        terms = ", ".join(f"{k} {v:.5f}" for k, v in gt["terms"].items())
+        print(f"ground truth (the true motion as exact NJF parameters): exact objective {gt['loss']:.5f} ({terms})")
     print(f"(torch: {args.iters} iterations, lr {args.lr}, {args.threads} thread(s); load average "
           f"{load_before[0]:.1f} -> {os.getloadavg()[0]:.1f})")
     return report

@@ -273,3 +273,25 @@ def test_rejects_bad_arrays():
         NJFModel(V[:, :2], F)
     with pytest.raises(InputError):
         NJFModel(V, F + 100)
+
+
+def test_params_from_vertices_reproduce_any_vertex_positions():
+    # any vertex positions are a piecewise-linear map of the mesh: its per-face gradients
+    # must pose the mesh there exactly, and a rigid motion must give rotation Jacobians
+    import trimesh
+
+    from md_classic.models.njf import NJFModel
+    from md_classic.rotation import axis_angle_to_matrix
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    model = NJFModel(V, F)
+    rng = np.random.default_rng(3)
+    R = axis_angle_to_matrix(np.array([0.3, -0.2, 0.5]))
+    frames = np.stack([V @ R.T + [0.1, 0.2, -0.3],
+                       V * [1.2, 0.9, 1.0] + 0.05 * np.sin(3 * V),
+                       V + 0.02 * rng.standard_normal(V.shape)])
+    p = model.params_from_vertices(frames)
+    np.testing.assert_allclose(model.vertices(p), frames, atol=1e-9)
+    J = p[0, :9 * len(F)].reshape(-1, 3, 3)
+    np.testing.assert_allclose(J, np.broadcast_to(R, J.shape), atol=1e-9)

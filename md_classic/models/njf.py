@@ -203,6 +203,37 @@ class NJFModel(JacobianFieldModel):
         self.n_solves += 1
         return x
 
+    def params_from_vertices(self, frames: np.ndarray) -> np.ndarray:
+        """NJF parameters [L, P] that pose the mesh exactly at the given vertices [L, N, 3].
+
+        Per face, J maps the rest frame (two edges and the normal, scaled as an edge) to the
+        posed one: the tangent part is the piecewise-linear map's gradient, which the Poisson
+        solve reproduces exactly; carrying the normal along keeps J a rotation for rigid
+        motion (the Jacobian regulariser sees only the deformation). Rotation and centre are
+        zero, the translation carries each frame's mean. For validation, e.g. scoring a known
+        ground-truth motion with the exact objective (benchmarks/vs_torch.py).
+        """
+        X = np.asarray(frames, dtype=np.float64)
+        N = self.rest_vertices.shape[0]
+        if X.ndim != 3 or X.shape[1:] != (N, 3):
+            raise ValueError(f"expected vertices [L, {N}, 3], got {X.shape}")
+        F = self.faces
+
+        def face_frames(V):  # [..., M, 3, 3], columns e1, e2, n (|n| = sqrt(2 area))
+            e1, e2 = V[..., F[:, 1], :] - V[..., F[:, 0], :], V[..., F[:, 2], :] - V[..., F[:, 0], :]
+            n = np.cross(e1, e2)
+            n = n / np.sqrt(np.linalg.norm(n, axis=-1, keepdims=True))
+            return np.stack([e1, e2, n], axis=-1)
+
+        J = face_frames(X) @ np.linalg.inv(face_frames(self.rest_vertices))  # [L, M, 3, 3]
+        L = X.shape[0]
+        params = np.zeros((L, self.n_params))
+        n_jac = 9 * self.n_blocks
+        params[:, :n_jac] = J.reshape(L, -1)
+        # the Poisson output is centred on the rest mean; the translation moves it
+        params[:, n_jac + 3:n_jac + 6] = (X.mean(axis=1) - self.rest_mean) / TRANSLATION_SCALE
+        return params
+
     # -- Poisson stage --------------------------------------------------------------------
 
     def poisson_vertices(self, J: np.ndarray) -> np.ndarray:
