@@ -10,8 +10,10 @@ at 64 and 640 channels (default workloads: smpl,njf). For each: whole-fit wall t
 timings, objective evaluations, time per evaluation (optimisation time / evaluations), the
 "unavoidable work" of one evaluation (ray casts of all frames plus one pass over the foreground
 features at full channel count) and the evaluation's ratio to it, the peak resident memory
-(ru_maxrss) and the peak private memory (RssAnon of /proc/self/status sampled every 20 ms during
-the fit: anonymous pages only, not file-backed ones such as a memory-mapped feature file).
+(ru_maxrss) and the peak private memory (RssAnon of the fitting process's /proc/<pid>/status,
+sampled every 20 ms by the parent process over the child's life: anonymous pages only, not
+file-backed ones such as a memory-mapped feature file; sampling from inside the fitting
+process slowed it, its sampling thread competing for the GIL).
 
 Each point runs in two fresh subprocesses: one builds the data (rig .glb or mesh, camera JSON,
 features .npy) in a temporary directory, the other loads it and fits, so the memory figures are
@@ -144,10 +146,11 @@ def build_inputs(spec: dict, d: str) -> dict:
 
 # ----------------------------------------------------------------------------- child: fit and measure
 
-def _rss_anon_kb() -> int | None:
-    """Anonymous resident memory of this process (kB), from /proc/self/status; None off Linux."""
+def _rss_anon_kb(pid: int | str = "self") -> int | None:
+    """Anonymous resident memory of a process (kB), from /proc/<pid>/status; None off Linux or
+    once the process has gone."""
     try:
-        with open("/proc/self/status") as fh:
+        with open(f"/proc/{pid}/status") as fh:
             for line in fh:
                 if line.startswith("RssAnon:"):
                     return int(line.split()[1])
@@ -157,15 +160,17 @@ def _rss_anon_kb() -> int | None:
 
 
 class AnonPeak:
-    """Samples RssAnon every ``interval`` s in a background thread while active; ``peak_kb``."""
+    """Samples RssAnon of process ``pid`` every ``interval`` s in a background thread while
+    active; ``peak_kb``. The fits are sampled from the parent process: a sampling thread inside
+    the fitting process competes for the GIL and slowed its evaluations (~20%, measured)."""
 
-    def __init__(self, interval: float = 0.02):
-        self.interval, self.peak_kb, self.n_samples = interval, None, 0
+    def __init__(self, interval: float = 0.02, pid: int | str = "self"):
+        self.interval, self.peak_kb, self.n_samples, self.pid = interval, None, 0, pid
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _sample(self):
-        v = _rss_anon_kb()
+        v = _rss_anon_kb(self.pid)
         if v is not None:
             self.peak_kb = v if self.peak_kb is None else max(self.peak_kb, v)
             self.n_samples += 1
@@ -218,11 +223,10 @@ def fit_inputs(spec: dict, d: str) -> dict:
     features = feat_path if spec["mmap"] else np.load(feat_path)
     smooth = SmoothOptions(schedule=QUICK_SCHEDULE) if spec["quick"] else None
     anon_before = _rss_anon_kb()
-    with AnonPeak() as anon:
-        t = time.perf_counter()
-        r = fit(mesh, camera_path, features, model=meta["model"], progress=False, smooth_options=smooth,
-                max_vertices=max(8000, meta["n_vertices"]))
-        wall = time.perf_counter() - t
+    t = time.perf_counter()
+    r = fit(mesh, camera_path, features, model=meta["model"], progress=False, smooth_options=smooth,
+            max_vertices=max(8000, meta["n_vertices"]))
+    wall = time.perf_counter() - t
     peak_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
     camera, _ = load_camera(camera_path)
@@ -243,20 +247,30 @@ def fit_inputs(spec: dict, d: str) -> dict:
             "timings_s": r.timings, "evaluations": r.n_evaluations, "s_per_evaluation": per_eval,
             "unavoidable_s": t_unavoidable, "eval_over_unavoidable": per_eval / t_unavoidable,
             "peak_rss_mb": peak_rss,
-            "peak_private_mb": None if anon.peak_kb is None else anon.peak_kb * mb,
             "private_before_fit_mb": None if anon_before is None else anon_before * mb,
-            "private_samples": anon.n_samples, "feature_file_mb": os.path.getsize(feat_path) / 2**20,
+            "feature_file_mb": os.path.getsize(feat_path) / 2**20,
             "build_s": meta["build_s"], "build_peak_rss_mb": meta["build_peak_rss_mb"]}
 
 
 # ----------------------------------------------------------------------------- parent
 
 def _child(*args: str) -> dict:
-    out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
-    if out.returncode != 0:
-        tail = "\n".join(out.stderr.strip().splitlines()[-15:])
-        raise RuntimeError(f"child {args[0]} failed (exit {out.returncode}):\n{tail}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    """Run this script as a child; its last stdout line is its JSON result. The child's peak
+    private memory (RssAnon, whole lifetime) is sampled from here and added as
+    ``peak_private_mb`` / ``private_samples``."""
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen([sys.executable, __file__, *args], stdout=out, stderr=err, text=True)
+        with AnonPeak(pid=proc.pid) as anon:
+            code = proc.wait()
+        out.seek(0), err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    if code != 0:
+        tail = "\n".join(stderr.strip().splitlines()[-15:])
+        raise RuntimeError(f"child {args[0]} failed (exit {code}):\n{tail}")
+    row = json.loads(stdout.strip().splitlines()[-1])
+    row["peak_private_mb"] = None if anon.peak_kb is None else anon.peak_kb / 1024
+    row["private_samples"] = anon.n_samples
+    return row
 
 
 def run_point(spec: dict) -> dict:

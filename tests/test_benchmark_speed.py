@@ -59,3 +59,14 @@ def test_private_ratio_and_plot(tmp_path):
     assert img.size[0] == 2 * 420 and img.size[1] > 600
     pixels = {tuple(p) for p in np.asarray(img.convert("RGB")).reshape(-1, 3).tolist()}
     assert all(c in pixels for c in _plot.COLOURS[:4])  # both time and both memory series drawn
+
+
+@pytest.mark.skipif(speed._rss_anon_kb() is None, reason="needs /proc/self/status (Linux)")
+def test_anon_peak_samples_another_process():
+    import subprocess
+
+    code = "import numpy as np, time; x = np.ones(200 * 2**20 // 8); time.sleep(0.4)"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    with speed.AnonPeak(interval=0.01, pid=proc.pid) as peak:
+        proc.wait()
+    assert peak.peak_kb is not None and peak.peak_kb > 150 * 1024
