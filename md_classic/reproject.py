@@ -97,8 +97,12 @@ def sample_bilinear_align_corners(feature_map: np.ndarray, uv: np.ndarray,
     h, w, A = feature_map.shape
     H, W = video_size
     xy = np.stack([(uv[:, 0] - 0.5) / (W - 1) * (w - 1), (uv[:, 1] - 0.5) / (H - 1) * (h - 1)], axis=1)
-    out = bilinear_weights(xy, (h, w)) @ feature_map.reshape(h * w, A).astype(np.float64)
-    return np.asarray(out).astype(np.float32)
+    Wb = bilinear_weights(xy, (h, w)).tocsc()
+    # only the tapped pixels, in float64 (not the whole map: a [h*w, A] float64 copy cost
+    # ~0.15 s at 640 channels)
+    cols = np.flatnonzero(np.diff(Wb.indptr))
+    taps = np.asarray(feature_map.reshape(h * w, A)[cols], dtype=np.float64)
+    return np.asarray(Wb[:, cols] @ taps).astype(np.float32)
 
 
 def row_kron(A: sp.csr_matrix, B: sp.csr_matrix) -> sp.csr_matrix:
