@@ -275,6 +275,19 @@ class ReferenceObjective:
         return out
 
 
+def _gather_pairs(V: np.ndarray, li: np.ndarray, vi: np.ndarray) -> np.ndarray:
+    """V[li, vi] for V [L, N, 3]: a flat row take on V's memory when V is contiguous as
+    [L, N, 3] or as [N, L, 3] (the LBS output's layout); 2-D fancy indexing on the strided view
+    took ~7x longer (54k pairs: 2.5 ms against 0.35 ms)."""
+    L, N = V.shape[:2]
+    if V.flags.c_contiguous:
+        return np.take(V.reshape(L * N, 3), li * N + vi, axis=0)
+    Vt = V.transpose(1, 0, 2)
+    if Vt.flags.c_contiguous:
+        return np.take(Vt.reshape(N * L, 3), vi * L + li, axis=0)
+    return V[li, vi]
+
+
 class CorrespondenceObjective:
     """Robust reprojection of matched vertices plus the reference regularisers (smooth in p).
 
@@ -325,7 +338,8 @@ class CorrespondenceObjective:
         from .correspond import reprojection_term
 
         li, vi, tgt, wgt = self._window_matches(frames)
-        value, g = reprojection_term(V[li, vi], self.camera, tgt, wgt, self.robust, self.scale, grad)
+        value, g = reprojection_term(_gather_pairs(V, li, vi), self.camera, tgt, wgt, self.robust,
+                                     self.scale, grad)
         value *= self.match_weight
         if not grad:
             return value, None

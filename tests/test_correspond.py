@@ -152,3 +152,15 @@ def test_matches_subset_renumbers_to_the_rows(case):
     np.testing.assert_array_equal(rows[sub.vertices], m.vertices[inside])
     np.testing.assert_array_equal(sub.uv, m.uv[:, inside])
     np.testing.assert_array_equal(sub.weight, m.weight[:, inside])
+
+
+def test_gather_pairs_on_every_layout():
+    from md_classic.objective import _gather_pairs
+
+    rng = np.random.default_rng(5)
+    base = rng.standard_normal((7, 4, 3))  # [N, L, 3] memory
+    li, vi = rng.integers(0, 4, 20), rng.integers(0, 7, 20)
+    for V in (base.transpose(1, 0, 2), np.ascontiguousarray(base.transpose(1, 0, 2)),
+              base.transpose(1, 0, 2)[:, ::2]):
+        vv = vi % V.shape[1]
+        np.testing.assert_array_equal(_gather_pairs(V, li, vv), V[li, vv])
