@@ -116,6 +116,12 @@ def test_forward_kinematics_vjp(with_root_parent):
                     lambda R, t, g: forward_kinematics_vjp(R, t, PARENTS, *g, root_parent=A),
                     [Rl, tl])
     assert err < TOL
+    # passing the forward pass's world rotations gives the same cotangents
+    gR, gt = rng.standard_normal((L, J, 3, 3)), rng.standard_normal((L, J, 3))
+    Rw, _ = forward_kinematics(Rl, tl, PARENTS, A)
+    for a_, b_ in zip(forward_kinematics_vjp(Rl, tl, PARENTS, gR, gt, A),
+                      forward_kinematics_vjp(Rl, tl, PARENTS, gR, gt, A, R_world=Rw)):
+        np.testing.assert_array_equal(a_, b_)
 
 
 def test_multiple_roots_in_pure_fk():

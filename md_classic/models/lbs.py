@@ -26,6 +26,7 @@ the tree, so all joints on one level are handled in one batched matmul.
 from __future__ import annotations
 
 import copy
+import functools
 from typing import Callable
 
 import numpy as np
@@ -127,8 +128,20 @@ def tree_levels(parents: np.ndarray) -> list[np.ndarray]:
     """Joints grouped by depth: parents [J] (-1 = root) -> [roots, their children, ...].
 
     Raises ValueError for out-of-range parents or a cycle. Joints need not be sorted.
+    (Memoised on the parents: FK and its VJP ask for the same tree every evaluation.)
     """
     parents = np.asarray(parents, dtype=np.int64)
+    if parents.ndim == 1:
+        return [lv.copy() for lv in _tree_levels_cached(tuple(parents.tolist()))]
+    return _tree_levels(parents)
+
+
+@functools.lru_cache(maxsize=64)
+def _tree_levels_cached(parents: tuple) -> tuple:
+    return tuple(_tree_levels(np.asarray(parents, dtype=np.int64)))
+
+
+def _tree_levels(parents: np.ndarray) -> list[np.ndarray]:
     J = parents.shape[0]
     if parents.ndim != 1 or np.any((parents < -1) | (parents >= J)):
         raise ValueError(f"parents must be [J] indices in [-1, {J}), got {parents}")
@@ -187,16 +200,17 @@ def forward_kinematics(local_rotations: np.ndarray, local_translations: np.ndarr
 
 def forward_kinematics_vjp(local_rotations: np.ndarray, local_translations: np.ndarray,
                            parents: np.ndarray, g_R: np.ndarray, g_t: np.ndarray,
-                           root_parent: np.ndarray | None = None):
+                           root_parent: np.ndarray | None = None, R_world: np.ndarray | None = None):
     """VJP of :func:`forward_kinematics`.
 
     (local_rotations [L, J, 3, 3], local_translations [L, J, 3], parents [J],
     dLoss/dR_world [L, J, 3, 3], dLoss/dt_world [L, J, 3]) -> (g_local_R, g_local_t).
+    R_world: the forward pass's world rotations, if already computed (else recomputed).
     """
     Rl = np.asarray(local_rotations, dtype=np.float64)
     tl = np.asarray(local_translations, dtype=np.float64)
     parents = np.asarray(parents, dtype=np.int64)
-    Rw, _ = forward_kinematics(Rl, tl, parents, root_parent)
+    Rw = forward_kinematics(Rl, tl, parents, root_parent)[0] if R_world is None else R_world
     # Cotangents of the world transforms accumulate the children's contributions, so walk
     # the levels bottom-up: a joint's total is complete before it is pushed to its parent.
     gRw = np.array(g_R, dtype=np.float64)
@@ -653,7 +667,7 @@ class LBSModel(AnimationModel):
             g_v, g_G = None, skin_with_matrix_vjp(S_T, self.scale * g)
         g_Rw, g_tw = skinning_transforms_vjp(f["Rw"], f["tw"], self.inverse_bind, g_G)
         g_lin, _ = forward_kinematics_vjp(f["lin"], f["t_loc"], self.parents, g_Rw, g_tw,
-                                          self.root_parent)
+                                          self.root_parent, R_world=f["Rw"])
         g_Rloc = g_lin @ np.swapaxes(self.S_init, -1, -2)
         if self.posedirs is not None:
             g_Rloc = g_Rloc + self._features_vjp(f["R_loc"], pose_blend_vjp(self.posedirs, g_v))
