@@ -134,16 +134,19 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
     H, W = footprint.shape
     Uh, Uw = resize_matrix(h, H), resize_matrix(w, W)  # [H, h], [W, w]
     Dh, Dw = resize_matrix(H, h), resize_matrix(W, w)  # [h, H], [w, W]
-    ref = reference.astype(np.float64)
+    # float32 products (as torch's float32 resize; the map is stored in float32 anyway), the
+    # scalar mean accumulated in float64: the float64 version's [h, w, A] temporaries cost
+    # ~1 s at 640 channels in a fresh process (page faults), measured.
+    ref = np.ascontiguousarray(reference, dtype=np.float32)
     # Scalar mean of the upsampled map over all pixels and channels.
     ch = np.asarray(Uh.sum(axis=0)).ravel() / H  # [h]
     cw = np.asarray(Uw.sum(axis=0)).ravel() / W  # [w]
-    mean = float(ch @ ref.sum(axis=2) @ cw / A)
+    mean = float(ch @ ref.sum(axis=2, dtype=np.float64) @ cw / A)
     # Without filling: (Dh Uh) ref (Dw Uw)^T per channel, as two plain BLAS products
-    # (rows along h on the [h, w*A] view, then Pw broadcast over the h slices).
-    Ph, Pw = (Dh @ Uh).toarray(), (Dw @ Uw).toarray()  # [h, h], [w, w]
-    # (Pw applied along w as one [w, w] x [w, h*A] product: a broadcast np.matmul over the
-    # h slices was ~40x slower, measured.)
+    # (rows along h on the [h, w*A] view, then Pw along w as one [w, w] x [w, h*A] product: a
+    # broadcast np.matmul over the h slices was ~40x slower, measured).
+    Ph = (Dh @ Uh).toarray().astype(np.float32)  # [h, h]
+    Pw = (Dw @ Uw).toarray().astype(np.float32)  # [w, w]
     tmp = (Ph @ ref.reshape(h, w * A)).reshape(h, w, A).transpose(1, 0, 2).reshape(w, h * A)
     out = (Pw @ tmp).reshape(w, h, A).transpose(1, 0, 2).reshape(h * w, A)
     ys, xs = np.nonzero(footprint)
@@ -155,8 +158,10 @@ def background_features(reference: np.ndarray, footprint: np.ndarray) -> np.ndar
         fp = ys * W + xs
         Up = row_kron(Uh.tocsr()[ys], Uw.tocsr()[xs])  # [n, h*w] = (Uh kron Uw)[fp]
         Dn = row_kron(Dh.T.tocsr()[ys], Dw.T.tocsr()[xs]).T.tocsr()  # [h*w, n] = (Dh kron Dw)[:, fp]
-        out -= (Dn @ Up) @ ref.reshape(h * w, A) - mean * np.asarray(Dn.sum(axis=1))
-    return out.reshape(h, w, A).astype(np.float32)
+        M = (Dn @ Up).astype(np.float32)  # float32, so the product does not upcast the map
+        out -= M @ ref.reshape(h * w, A)
+        out += (mean * np.asarray(Dn.sum(axis=1))).astype(np.float32)
+    return out.reshape(h, w, A)
 
 
 def reproject_reference(vertices: np.ndarray, faces: np.ndarray, reference: np.ndarray,
