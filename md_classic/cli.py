@@ -69,7 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per frozen-face solve")
     f.add_argument("--max-recasts", type=int, default=6, help="re-casts per stage (default 6)")
     f.add_argument("--time-limit", type=float, default=None, help="stop optimising after this many seconds")
-    f.add_argument("--backend", default="open3d", choices=["open3d", "embreex"], help="Embree front-end")
+    f.add_argument("--backend", default="auto", choices=["auto", "open3d", "embreex"],
+                   help="Embree front-end (default auto: embreex for the correspondence fit, open3d "
+                        "for the re-casting reference objective)")
     f.add_argument("--no-preview", action="store_true", help="skip preview.gif")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -160,6 +161,22 @@ def _load_inputs(mesh, camera, features, image_size, load_mesh_file=True):
             camera_name, feats, features_name)
 
 
+def resolve_backend(backend: str, objective: str) -> str:
+    """``"auto"``: embreex for the correspondence fit, open3d otherwise (or once loaded).
+
+    The correspondence fit casts rays 17 times (the reference frame at video resolution, every
+    frame once at the end), so importing open3d (0.5-1.3 s, half of it its plotly
+    visualisation) costs more than its faster casts save; the reference objective re-casts
+    hundreds of times, where open3d's 3-4x faster casts win (benchmarks/raycast.py). Both give
+    the same face ids (tested).
+    """
+    if backend != "auto":
+        return backend
+    if objective == "correspondence" and "open3d" not in sys.modules:
+        return "embreex"
+    return "open3d"
+
+
 def _all_finite(x: np.ndarray) -> bool:
     """np.isfinite(x).all() without an x-sized boolean temporary: NaN and inf propagate into a
     float64 sum (which cannot overflow for float16/32 data); only if it is not finite (or the
@@ -258,7 +275,7 @@ def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame
 def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         image_size: tuple[int, int] | None = None, weights: LossWeights | dict | None = None,
         n_basis: int | None = None, options: OptimizeOptions | None = None,
-        max_vertices: int = 8000, backend: str = "open3d", progress: bool = True,
+        max_vertices: int = 8000, backend: str = "auto", progress: bool = True,
         smooth_options: SmoothOptions | None = None,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
@@ -308,6 +325,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         objective = "correspondence"
     if objective not in OBJECTIVES:
         raise InputError(None, f"unknown objective {objective!r}; available: {', '.join(OBJECTIVES)}")
+    backend = resolve_backend(backend, objective)
     if isinstance(weights, dict):
         weights = LossWeights.from_dict(weights)
     if njf_handles is not None and int(njf_handles) < 0:

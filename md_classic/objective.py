@@ -142,9 +142,15 @@ class ReferenceObjective:
         self.render_faces = reference.render_faces
         self.origin, self.dirs = pixel_rays(camera)
         self.gram = face_gram(reference.vertex_features, self.faces[self.render_faces])
-        bg = reference.background.reshape(-1, self.n_channels).astype(np.float64)
-        bg_unit = bg / np.maximum(np.linalg.norm(bg, axis=1, keepdims=True), EPS)
-        bg_unit_t = np.ascontiguousarray(bg_unit.T)  # [A, h*w], the features' own layout
+        bg = np.asarray(reference.background, np.float32).reshape(-1, self.n_channels)
+        if render_loss == "cosine":
+            # unit background [A, h*w] in the features' own layout, float32 (the dot products
+            # below still accumulate in float64; 2e-8 from a float64 copy, and no [h*w, A]
+            # float64 temporaries, which cost ~0.3 s at 640 channels)
+            bn = np.sqrt(np.einsum("pa,pa->p", bg, bg, dtype=np.float64))
+            bg_unit_t = np.ascontiguousarray((bg / np.maximum(bn, EPS)[:, None].astype(np.float32)).T)
+        else:
+            bg = bg.astype(np.float64)
         # Per-pixel background distance (1 - cos, or the squared error for "mse") per frame,
         # one pass over the features.
         self.background_distance = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)

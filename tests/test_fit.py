@@ -128,3 +128,17 @@ def test_blas_threads_are_limited_inside_the_smooth_fit_and_restored():
     assert abs(r.params[0, 0] - 1.0) < 1e-6
     assert seen and all(all(k <= optimize.SMOOTH_BLAS_THREADS for k in c) for c in seen)
     assert blas_thread_counts() == before
+
+
+def test_auto_backend_choice(monkeypatch):
+    import sys as _sys
+
+    from md_classic.fit import resolve_backend
+
+    monkeypatch.delitem(_sys.modules, "open3d", raising=False)
+    assert resolve_backend("auto", "correspondence") == "embreex"  # few casts: skip open3d's import
+    assert resolve_backend("auto", "reference") == "open3d"  # re-casts: open3d's faster casts
+    assert resolve_backend("auto", "correspondence+render") == "open3d"
+    assert resolve_backend("open3d", "correspondence") == "open3d"
+    monkeypatch.setitem(_sys.modules, "open3d", object())  # already paid for: use it
+    assert resolve_backend("auto", "correspondence") == "open3d"
