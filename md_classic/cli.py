@@ -61,9 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--match-search", choices=["candidates", "exact"], default="candidates",
                    help="matching search: exact scores over approximate candidates (default) or "
                         "every pixel at full channels (slower, same matches up to near-ties)")
-    f.add_argument("--fit-vertices", type=int, default=-1,
+    f.add_argument("--fit-vertices", type=int, default=0,
                    help="correspondence fit over at most N vertices spread by farthest-point sampling "
-                        "(faster on dense meshes; 0 = all; default: see README for the measured effect)")
+                        "(faster on dense meshes, costs accuracy: see README; default 0 = all)")
     f.add_argument("--max-vertices", type=int, default=8000, help="decimate above this (default 8000)")
     f.add_argument("--stages", type=int, default=4, help="curriculum stages (default 4)")
     f.add_argument("--inner-iterations", type=int, default=15, help="L-BFGS iterations per frozen-face solve")

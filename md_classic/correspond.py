@@ -116,10 +116,7 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     ref = unit_frames(reference_frame)[support].astype(np.float32)  # [q, A]
     project_channels = None
     if channels is not None and 0 < channels < ref.shape[1]:
-        # Principal directions of the reference support's (unit) features: [A, channels].
-        r64 = ref.astype(np.float64)
-        _, vecs = np.linalg.eigh(r64.T @ r64)  # ascending eigenvalues
-        basis = np.ascontiguousarray(vecs[:, ::-1][:, :channels]).astype(np.float32)
+        basis = principal_directions(ref, channels)  # of the reference support's features
 
         def project_channels(x):
             y = x @ basis
@@ -148,8 +145,7 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
         raise ValueError(f"search must be 'exact' or 'candidates', got {search!r}")
     direct = (n - len(support)) * A_eff < 32 * n if scores == "auto" else scores == "direct"
     if search == "candidates":
-        # the footprint pixels (columns of the support the vertices actually sample)
-        fp = np.flatnonzero(np.diff(Wv.tocsc().indptr) > 0)
+        fp = np.flatnonzero(used[support])  # the support pixels the vertices actually sample
         cand = _CandidateSearch(ref, fp, Wv[:, fp].tocsr(), a, (h, w), margin, search_channels)
     for l in range(L):
         if l == reference_frame:
@@ -200,6 +196,13 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     return Matches(idx, uv, weight, cos, fb, uv_ref)
 
 
+def principal_directions(x: np.ndarray, k: int) -> np.ndarray:
+    """[A, k] float32: the top-k principal directions (uncentred) of the rows of x [q, A]."""
+    x64 = np.asarray(x, np.float64)
+    _, vecs = np.linalg.eigh(x64.T @ x64)  # ascending eigenvalues
+    return np.ascontiguousarray(vecs[:, ::-1][:, :k]).astype(np.float32)
+
+
 class _CandidateSearch:
     """Candidate target pixels of one frame, then exact vertex scores over them.
 
@@ -216,9 +219,7 @@ class _CandidateSearch:
         A = ref.shape[1]
         self.basis = None
         if A > 2 * search_channels:
-            r64 = self.ref_fp.astype(np.float64)
-            _, vecs = np.linalg.eigh(r64.T @ r64)  # ascending eigenvalues
-            self.basis = np.ascontiguousarray(vecs[:, ::-1][:, :search_channels]).astype(np.float32)
+            self.basis = principal_directions(self.ref_fp, search_channels)
             self.ref_k = self.ref_fp @ self.basis  # [f, k]
         # pixel route (footprint scores mixed by the sparse weights) or direct (n A per pixel)
         n, f = Wv_fp.shape

@@ -33,7 +33,6 @@ OBJECTIVES = ("correspondence", "correspondence+render", "reference")
 # camera are genuine depth motion, which the stronger prior suppressed).
 RIG_CORRESPONDENCE_DEPTH_WEIGHT = 0.3
 DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measured, README
-DEFAULT_FIT_VERTICES = None  # correspondence fits over at most this many vertices (None: all)
 # Rigs, correspondence fits: squared second difference of the joint rotations
 # (md_classic.losses.acceleration_loss, group "body_pose" only: root motion and orientation keep their genuine
 # accelerations, e.g. a jump's) damps the frame-to-frame jitter noisy matches put into the fit
@@ -280,7 +279,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         match_weight: float = 1.0, isometry_weight: float = 0.0, betas=None,
         objective: str | None = None, render_loss: str = "cosine",
         njf_handles: int | None = None, match_channels: int | None = None,
-        match_search: str = "candidates", fit_vertices: int | None = -1,
+        match_search: str = "candidates", fit_vertices: int | None = None,
         acceleration_weight: float | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
@@ -308,8 +307,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     match_channels: optional channel compression of the matching search (PCA of the
     reference footprint's features; off by default, see README for its measured effect).
     fit_vertices: correspondence objectives: evaluate the match and depth terms on at most this
-    many vertices, spread over the surface by farthest-point sampling (None: all; -1: the
-    default ``DEFAULT_FIT_VERTICES``). The result poses the whole mesh either way.
+    many vertices, spread over the surface by farthest-point sampling (default None: all; a
+    subset costs accuracy, README). The result poses the whole mesh either way.
     match_search: ``"candidates"`` (default: exact scores over the target pixels an approximate
     search keeps, see :func:`~md_classic.correspond.match_vertices`) or ``"exact"`` (every
     pixel at full channels; the same matches up to rare near-ties, slower).
@@ -330,7 +329,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         weights = LossWeights.from_dict(weights)
     if njf_handles is not None and int(njf_handles) < 0:
         raise InputError(None, f"njf_handles must be >= 0 (0 = per-face Jacobians), got {njf_handles}")
-    if fit_vertices is not None and fit_vertices != -1 and int(fit_vertices) < 1:
+    if fit_vertices is not None and int(fit_vertices) < 1:
         raise InputError(None, f"fit_vertices must be >= 1 (or None for all vertices), got {fit_vertices}")
     if match_search not in ("candidates", "exact"):
         raise InputError(None, f"match_search must be 'candidates' or 'exact', got {match_search!r}")
@@ -370,12 +369,11 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         if weights is None and model != "njf":
             corr_weights = LossWeights(depth=RIG_CORRESPONDENCE_DEPTH_WEIGHT)
             extra["correspondence_weights"] = asdict(corr_weights)
-        n_fit = DEFAULT_FIT_VERTICES if fit_vertices == -1 else fit_vertices
         obj_model, obj_matches = fit_model, matches
-        if n_fit is not None and 0 < int(n_fit) < len(V_fit) and not isometry_weight:
+        if fit_vertices is not None and int(fit_vertices) < len(V_fit) and not isometry_weight:
             from .models.njf_handles import farthest_point_sampling
 
-            rows = np.sort(farthest_point_sampling(V_fit, int(n_fit)))
+            rows = np.sort(farthest_point_sampling(V_fit, int(fit_vertices)))
             obj_model, obj_matches = fit_model.vertex_subset(rows), matches.subset(rows)
             extra["fit_vertices"] = int(len(rows))
         accel_weight = acceleration_weight

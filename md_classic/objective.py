@@ -23,6 +23,7 @@ from .losses import LossWeights
 from .models.base import AnimationModel
 from .raycast import cast_face_ids, ray_barycentrics, ray_barycentrics_vjp
 from .render import EPS, face_gram, foreground_cosine, foreground_cosine_vjp, pixel_target_dots
+from .correspond import reprojection_term
 from .reproject import ReferenceFeatures
 
 
@@ -310,7 +311,8 @@ class CorrespondenceObjective:
         self.isometry_weight = float(isometry_weight)
         # optional temporal prior (losses.acceleration_loss) on the named groups (None: all)
         self.acceleration_weight = float(acceleration_weight)
-        self.acceleration_groups = None if acceleration_groups is None else tuple(acceleration_groups)
+        self._acceleration_groups = [g for g in model.groups
+                                     if acceleration_groups is None or g.name in acceleration_groups]
         self._normals = None
         if self.isometry_weight and model.jacobian_group is not None:
             v, f = model.rest_vertices, model.faces
@@ -341,8 +343,6 @@ class CorrespondenceObjective:
     def _match_term(self, V, frames, grad, gV=None):
         """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V; the
         gradient is added into ``gV`` when given (saves a full-size temporary)."""
-        from .correspond import reprojection_term
-
         li, vi, tgt, wgt = self._window_matches(frames)
         value, g = reprojection_term(_gather_pairs(V, li, vi), self.camera, tgt, wgt, self.robust,
                                      self.scale, grad)
@@ -359,13 +359,10 @@ class CorrespondenceObjective:
         terms, gV, gP = regularizers(self.model, P, V, self.camera, self.reference_delta,
                                      self.weights, grad)
         if self.acceleration_weight:
-            from .losses import acceleration_loss, acceleration_loss_vjp
-
-            agroups = [g for g in self.model.groups
-                       if self.acceleration_groups is None or g.name in self.acceleration_groups]
-            terms["acceleration"] = acceleration_loss(P, agroups, self.acceleration_weight)
+            groups, w = self._acceleration_groups, self.acceleration_weight
+            terms["acceleration"] = losses.acceleration_loss(P, groups, w)
             if grad:
-                gP = gP + acceleration_loss_vjp(P, agroups, self.acceleration_weight)
+                gP = gP + losses.acceleration_loss_vjp(P, groups, w)
         if self._normals is not None:
             jgrp = self.model.group(self.model.jacobian_group)
             terms["isometry"] = losses.isometry_loss(P, jgrp, self._normals, self.isometry_weight)

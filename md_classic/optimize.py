@@ -168,17 +168,16 @@ class SmoothOptions:
 SMOOTH_BLAS_THREADS = 1
 
 
-def _with_blas_threads(n_of):
-    def wrap(fn):
-        @functools.wraps(fn)
-        def run(*args, **kwargs):
-            with limit_blas_threads(n_of()):
-                return fn(*args, **kwargs)
-        return run
-    return wrap
+def _few_blas_threads(fn):
+    """Run ``fn`` with SMOOTH_BLAS_THREADS threads per BLAS pool (read at call time)."""
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        with limit_blas_threads(SMOOTH_BLAS_THREADS):
+            return fn(*args, **kwargs)
+    return run
 
 
-@_with_blas_threads(lambda: SMOOTH_BLAS_THREADS)
+@_few_blas_threads
 def minimize_smooth(objective, basis: np.ndarray, options: SmoothOptions | None = None,
                     progress: bool = True, start: np.ndarray | None = None) -> OptimizeResult:
     """L-BFGS-B over basis coefficients [K, P] of a smooth objective (no ray casting inside).

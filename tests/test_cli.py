@@ -233,11 +233,22 @@ def test_demo_small(tmp_path):
     assert rig["ratio"] < 1.0
 
 
+def _fit_command(p):
+    return ["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"], "--no-preview", "--quiet"]
+
+
+def _assert_rejected(command, out, capsys, message):
+    """The fit exits 2 with ``message`` on stderr and writes no output directory."""
+    capsys.readouterr()
+    assert run(command + ["--out", out]) == 2
+    assert message in capsys.readouterr().err and not out.exists()
+
+
 def test_njf_handle_and_match_channel_options(inputs, tmp_path, capsys):
     """--njf-handles sets the handle count the fit reports (0 = per-face Jacobians); a negative
     count is a clear input error; --match-channels reaches the matching."""
     case, p = inputs
-    base = ["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"], "--no-preview", "--quiet"]
+    base = _fit_command(p)
     assert run(base + ["--out", tmp_path / "h", "--njf-handles", "6", "--match-channels", "4"]) == 0
     rep = json.loads((tmp_path / "h" / "report.json").read_text())
     assert rep["njf_handles"] == 6
@@ -245,21 +256,17 @@ def test_njf_handle_and_match_channel_options(inputs, tmp_path, capsys):
     assert r["params"].shape[1] == 9 * len(case.faces) + 9  # always full NJF parameters
     assert run(base + ["--out", tmp_path / "f", "--njf-handles", "0"]) == 0
     assert "njf_handles" not in json.loads((tmp_path / "f" / "report.json").read_text())
-    capsys.readouterr()
-    assert run(base + ["--out", tmp_path / "bad", "--njf-handles", "-1"]) == 2
-    assert "njf_handles must be >= 0" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    _assert_rejected(base + ["--njf-handles", "-1"], tmp_path / "bad", capsys, "njf_handles must be >= 0")
 
 
 def test_fit_vertices_and_match_search_options(inputs, tmp_path, capsys):
     """--fit-vertices N fits over N farthest-point-sampled vertices (reported) and still poses
     the whole mesh; --match-search exact runs the full search; bad values are input errors."""
     case, p = inputs
-    base = ["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"], "--no-preview", "--quiet"]
+    base = _fit_command(p)
     assert run(base + ["--out", tmp_path / "s", "--fit-vertices", "150", "--match-search", "exact"]) == 0
     rep = json.loads((tmp_path / "s" / "report.json").read_text())
     assert rep["fit_vertices"] == 150
     r = np.load(tmp_path / "s" / "result.npz")
     assert r["vertices"].shape[1] == len(case.vertices)
-    capsys.readouterr()
-    assert run(base + ["--out", tmp_path / "bad", "--fit-vertices", "-3"]) == 2
-    assert "fit_vertices must be >= 1" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    _assert_rejected(base + ["--fit-vertices", "-3"], tmp_path / "bad", capsys, "fit_vertices must be >= 1")
