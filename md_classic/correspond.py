@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .camera import Camera, project, to_view, to_view_vjp, view_to_pixels, view_to_pixels_vjp
+from .camera import Camera, project, to_view, to_view_vjp
 from .render import EPS
 from .reproject import bilinear_weights
 
@@ -113,7 +113,8 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     # float32 throughout: a float64 sparse factor would upcast (copy) the [q, h*w] score map
     # of every frame and run the product in float64, ~10x slower (benchmarks/speed.py).
     Wv = Wv[:, support].tocsr().astype(np.float32)  # [n, q]
-    ref = unit_frames(reference_frame)[support].astype(np.float32)  # [q, A]
+    frame_of = _frame_reader(unit_frames)
+    ref = np.ascontiguousarray(frame_of(reference_frame).rows(support), dtype=np.float32)  # [q, A]
     project_channels = None
     if channels is not None and 0 < channels < ref.shape[1]:
         basis = principal_directions(ref, channels)  # of the reference support's features
@@ -151,13 +152,14 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
         if l == reference_frame:
             uv[l], cos[l], fb[l] = uv_ref, 1.0, 0.0
             continue
-        T = unit_frames(l).astype(np.float32, copy=False)  # [h*w, A]
+        fr = frame_of(l)
         if project_channels is not None:
-            T = project_channels(T)
+            fr = GivenUnitFrame(project_channels(fr.unit()))
         if search == "candidates":
-            scores_of, pixels_of, column_of = cand.frame(T)
+            scores_of, pixels_of, column_of = cand.frame(fr)
             C = None
         else:
+            T = fr.unit()  # [h*w, A]
             C = None if direct else ref @ T.T  # [q, h*w] pixel-to-pixel cosines
         for s in range(0, n, chunk):
             e = min(s + chunk, n)
@@ -189,7 +191,7 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
                 q = np.argmax(C[:, best], axis=0)
             else:  # exact, once per distinct matched pixel
                 ub, inv = np.unique(best, return_inverse=True)
-                q = np.argmax(ref @ T[ub].T, axis=0)[inv]
+                q = np.argmax(ref @ fr.rows(ub).T, axis=0)[inv]
             fb[l, s:e] = np.linalg.norm(sup_xy[q] - xy[s:e], axis=1)
     weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
     weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information
@@ -225,21 +227,21 @@ class _CandidateSearch:
         n, f = Wv_fp.shape
         self.direct = n * A <= f * A + 8 * Wv_fp.nnz
 
-    def frame(self, T):
-        """T [h*w, A] unit target features -> (scores(s, e) -> [e - s, |U|] exact scores of
-        vertices s:e at the candidate pixels, U [|U|] the candidate pixel indices, column [h*w]
-        the column of each pixel in U (-1 outside))."""
+    def frame(self, fr):
+        """fr: the target frame (:class:`FrameFeatures`) -> (scores(s, e) -> [e - s, |U|] exact
+        scores of vertices s:e at the candidate pixels, U [|U|] the candidate pixel indices,
+        column [h*w] the column of each pixel in U (-1 outside))."""
         h, w = self.size
         if self.basis is None:
-            approx = self.ref_fp @ T.T  # [f, h*w]
+            approx = self.ref_fp @ fr.unit().T  # [f, h*w]
         else:
-            approx = self.ref_k @ (T @ self.basis).T
+            approx = self.ref_k @ fr.project(self.basis).T
         keep = (approx >= approx.max(axis=1, keepdims=True) - self.margin).any(axis=0)
         # with the 8-neighbours, so the soft-argmax window of any maximum is in the set
         U = np.flatnonzero(_dilate(keep.reshape(h, w), 1).ravel())
         column = np.full(h * w, -1, dtype=np.int64)
         column[U] = np.arange(len(U))
-        TU = T[U]  # [|U|, A]
+        TU = fr.rows(U)  # [|U|, A] unit features of the candidates only
         if self.direct:
             return (lambda s, e: self.a[s:e] @ TU.T), U, column
         C = self.ref_fp @ TU.T  # [f, |U|] exact footprint scores
@@ -253,17 +255,82 @@ def _n_frames(unit_frames) -> int:
     return int(n)
 
 
-class UnitFrames:
-    """``l -> [h*w, A]`` unit-length features of frame l from a [L, A, h, w] (maybe mmapped) video."""
+class FrameFeatures:
+    """One frame's features, normalised to unit length only where asked for.
 
-    def __init__(self, features: np.ndarray):
+    X: [A, h*w] float32 raw features (the file's layout); norms: [h*w] float32 pixel norms. The
+    candidate search reads a few thousand of a frame's pixels at full channels, so normalising
+    the whole frame (a write of the [h*w, A] map) is skipped; every accessor gives the numbers
+    of :func:`~md_classic.objective.unit_features`.
+    """
+
+    def __init__(self, X: np.ndarray, norms: np.ndarray):
+        self.X = X
+        self.norms = np.maximum(norms, np.float32(EPS))
+
+    def unit(self) -> np.ndarray:
+        """[h*w, A] unit features of every pixel (a transposed view)."""
+        return (self.X / self.norms).T
+
+    def rows(self, pixels: np.ndarray) -> np.ndarray:
+        """[len(pixels), A] unit features of the given pixels (a transposed view)."""
+        out = np.take(self.X, pixels, axis=1)  # ~1.7x faster than fancy indexing plus a divide
+        out /= self.norms[pixels]
+        return out.T
+
+    def project(self, basis: np.ndarray) -> np.ndarray:
+        """[h*w, k] unit features times basis [A, k], without normalising the [h*w, A] map."""
+        return (basis.T @ self.X / self.norms).T
+
+
+class GivenUnitFrame:
+    """:class:`FrameFeatures`' interface over a frame's unit features T [h*w, A] already made."""
+
+    def __init__(self, T: np.ndarray):
+        self.T = np.asarray(T, dtype=np.float32)
+
+    def unit(self) -> np.ndarray:
+        return self.T
+
+    def rows(self, pixels: np.ndarray) -> np.ndarray:
+        return self.T[pixels]
+
+    def project(self, basis: np.ndarray) -> np.ndarray:
+        return self.T @ basis
+
+
+class UnitFrames:
+    """Unit-length features of a [L, A, h, w] (maybe memory-mapped) video, frame by frame.
+
+    ``unit_frames(l)`` -> [h*w, A] unit features of frame l; ``unit_frames.frame(l)`` -> its
+    :class:`FrameFeatures` (normalised on demand). norms: optional [L, h*w] pixel norms already
+    computed by another pass over the video (the reference objective's background term
+    computes them, :attr:`~md_classic.objective.ReferenceObjective.pixel_norms`).
+    """
+
+    def __init__(self, features: np.ndarray, norms: np.ndarray | None = None):
         self.features = features
         self.n_frames = features.shape[0]
+        self.norms = norms
+
+    def frame(self, l: int) -> FrameFeatures:
+        A = self.features.shape[1]
+        X = np.asarray(self.features[l], dtype=np.float32).reshape(A, -1)
+        if self.norms is not None:
+            n = self.norms[l]
+        else:  # as unit_features: float64 accumulation
+            n = np.sqrt(np.einsum("ap,ap->p", X, X, dtype=np.float64)).astype(np.float32)
+        return FrameFeatures(X, n)
 
     def __call__(self, l: int) -> np.ndarray:
-        from .objective import unit_features
+        return self.frame(l).unit()
 
-        return unit_features(self.features[l])
+
+def _frame_reader(unit_frames):
+    """``l -> FrameFeatures``-like for a :class:`UnitFrames` or any callable ``l -> [h*w, A]``."""
+    if hasattr(unit_frames, "frame"):
+        return unit_frames.frame
+    return lambda l: GivenUnitFrame(unit_frames(l))
 
 
 # ------------------------------------------------------------------ robust reprojection loss
@@ -323,13 +390,26 @@ def reprojection_term(points: np.ndarray, camera: Camera, target: np.ndarray, we
     the loss is normalised by the weights' sum either way). Returns (value, g_points [m, 3] or
     None).
     """
+    # The projection and its VJP written out per coordinate (the same arithmetic as
+    # to_view / view_to_pixels and their VJPs): no [m, 2] stacks or broadcast products with a
+    # length-2 or -3 inner axis, which made up most of this function's time.
     x = to_view(points, camera)  # one view-space transform serves value and gradient
-    r = view_to_pixels(x, camera) - target
-    e2 = np.sum(r * r, axis=1)
+    K = camera.K
+    inv_z = 1.0 / x[:, 2]
+    a, b = x[:, 0] * inv_z, x[:, 1] * inv_z
+    ru = K[0, 0] * a + K[0, 1] * b + K[0, 2] - target[:, 0]
+    rv = K[1, 1] * b + K[1, 2] - target[:, 1]
+    e2 = ru * ru + rv * rv
     rho, drho = ROBUST[robust](e2, scale)
     norm = 1.0 / max(float(weight.sum()), 1e-12)
     value = float(np.dot(weight, rho) * norm)
     if not grad:
         return value, None
-    g_uv = (2.0 * norm * weight * drho)[:, None] * r  # d value / d uv
-    return value, to_view_vjp(points, camera, view_to_pixels_vjp(x, camera, g_uv))
+    c = (2.0 * norm) * weight * drho  # d value / d e2 times 2: g_uv = c * r
+    ga = K[0, 0] * (c * ru)
+    gb = K[0, 1] * (c * ru) + K[1, 1] * (c * rv)
+    g_view = np.empty_like(x)
+    np.multiply(ga, inv_z, out=g_view[:, 0])
+    np.multiply(gb, inv_z, out=g_view[:, 1])
+    np.multiply(-(ga * a + gb * b), inv_z, out=g_view[:, 2])
+    return value, to_view_vjp(points, camera, g_view)

@@ -349,7 +349,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     extra = {}
     t = time.perf_counter()
     # Matches serve the correspondence fit and, for every fit, the quality signal.
-    matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats),
+    matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats, ref_obj.pixel_norms),
                              reference_frame, channels=match_channels, search=match_search)
     timings["matching"] = time.perf_counter() - t
     if match_channels:

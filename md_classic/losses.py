@@ -64,6 +64,20 @@ def depth_loss_vjp(view_z: np.ndarray, reference_delta: np.ndarray, weight: floa
     return s.sum(axis=1, keepdims=True) / N - s
 
 
+def depth_loss_and_vjp(view_z: np.ndarray, reference_delta: np.ndarray, weight: float,
+                       g: float = 1.0) -> tuple[float, np.ndarray]:
+    """(:func:`depth_loss`, :func:`depth_loss_vjp`) from one pass over the residuals (the
+    objective's hot path; the same numbers as the two calls, tested)."""
+    L, N = view_z.shape
+    d = view_z.mean(axis=1, keepdims=True) - view_z
+    d -= reference_delta
+    value = float(weight * np.abs(d).mean())
+    s = np.sign(d)
+    s[np.abs(d) <= DEPTH_KINK_TOL] = 0.0  # as depth_loss_vjp: the kink's subgradient
+    s *= g * weight / (L * N)
+    return value, s.sum(axis=1, keepdims=True) / N - s
+
+
 def smoothness_loss(params: np.ndarray, groups: list[ParamGroup], weight: float) -> float:
     """``w * sum_groups mean |p^{l+1} - p^l| / n_groups`` over consecutive frames. params [L, P]."""
     if params.shape[0] < 2:

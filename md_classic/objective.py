@@ -82,16 +82,50 @@ def unit_features(frame: np.ndarray, dtype=np.float32) -> np.ndarray:
     return (x / np.maximum(n, EPS)).T
 
 
+def _frame_major(V: np.ndarray) -> np.ndarray | None:
+    """The [N, L, 3] C-contiguous array that V [L, N, 3] is a transposed view of (the LBS
+    output's layout), or None when V is not laid out that way."""
+    Vt = V.transpose(1, 0, 2)
+    return Vt if Vt.flags.c_contiguous and not V.flags.c_contiguous else None
+
+
+def view_depth(V: np.ndarray, camera: Camera) -> np.ndarray:
+    """[L, N] view-space depth of vertices V [L, N, 3]: ``V @ R[2] + t[2]``, as one flat
+    product on V's own memory layout (a product over a strided view took ~2x longer), returned
+    C-contiguous (the depth term's row reductions ran ~1.4x slower on a transposed view)."""
+    Vt = _frame_major(V)
+    if Vt is None:
+        return V @ camera.R[2] + camera.t[2]
+    return np.ascontiguousarray((Vt.reshape(-1, 3) @ camera.R[2] + camera.t[2]).reshape(Vt.shape[:2]).T)
+
+
+def depth_gradient_vertices(g_z: np.ndarray, camera: Camera, like: np.ndarray) -> np.ndarray:
+    """VJP of :func:`view_depth`: g_z [L, N] -> dL/dV [L, N, 3] (``g_z[..., None] * R[2]``),
+    laid out in memory as ``like`` [L, N, 3] is, so the model's VJP reads it without a
+    transposing copy; filled one coordinate at a time (a broadcast product with a length-3
+    inner axis ran ~2x slower)."""
+    Vt = _frame_major(like)
+    out = np.empty(like.shape) if Vt is None else np.empty(Vt.shape).transpose(1, 0, 2)
+    r = camera.R[2]
+    for c in range(3):
+        np.multiply(g_z, r[c], out=out[..., c])
+    return out
+
+
 def regularizers(model: AnimationModel, P: np.ndarray, V: np.ndarray, camera: Camera,
                  reference_delta: np.ndarray, weights: LossWeights, grad: bool = True):
     """The reference's depth, smoothness, fidelity (and NJF Jacobian) terms over a window.
 
     P: [Lw, P] window parameters; V: [Lw, N, 3] their posed vertices.
-    Returns (terms dict, dL/dV [Lw, N, 3] or None, dL/dP [Lw, P] or None).
+    Returns (terms dict, dL/dV [Lw, N, 3] (in V's memory layout) or None, dL/dP [Lw, P] or None).
     """
-    z = V @ camera.R[2] + camera.t[2]  # [Lw, N] view depth
+    z = view_depth(V, camera)  # [Lw, N]
     groups = model.groups
-    terms = {"depth": losses.depth_loss(z, reference_delta, weights.depth),
+    if grad:
+        depth, gz = losses.depth_loss_and_vjp(z, reference_delta, weights.depth)
+    else:
+        depth = losses.depth_loss(z, reference_delta, weights.depth)
+    terms = {"depth": depth,
              "smooth": losses.smoothness_loss(P, groups, weights.smooth),
              "fidelity": losses.fidelity_loss(P, groups, weights.fidelity)}
     jg = model.jacobian_group
@@ -99,8 +133,7 @@ def regularizers(model: AnimationModel, P: np.ndarray, V: np.ndarray, camera: Ca
         terms["jacobian"] = losses.jacobian_loss(P, model.group(jg), weights.jacobian)
     if not grad:
         return terms, None, None
-    gz = losses.depth_loss_vjp(z, reference_delta, weights.depth)
-    gV = gz[..., None] * camera.R[2]
+    gV = depth_gradient_vertices(gz, camera, V)
     gP = losses.smoothness_loss_vjp(P, groups, weights.smooth)
     gP += losses.fidelity_loss_vjp(P, groups, weights.fidelity)
     if jg is not None:
@@ -156,6 +189,9 @@ class ReferenceObjective:
         # one pass over the features.
         self.background_distance = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
         self.target_sq = None
+        # [L, h*w] float32 pixel norms (cosine loss), as unit_features computes them: the
+        # matching's frames reuse them (correspond.UnitFrames) instead of a second pass
+        self.pixel_norms = None if render_loss == "mse" else np.empty((self.n_frames, self.h * self.w), np.float32)
         if render_loss == "mse":
             self.target_sq = np.empty((self.n_frames, self.h * self.w), dtype=np.float64)
         for l in range(self.n_frames):
@@ -166,6 +202,7 @@ class ReferenceObjective:
                 dots = np.einsum("ap,ap->p", x, bg_unit_t, dtype=np.float64)
                 norms = np.sqrt(np.einsum("ap,ap->p", x, x, dtype=np.float64))
                 self.background_distance[l] = 1.0 - dots / np.maximum(norms, EPS)
+                self.pixel_norms[l] = norms
             else:
                 t = np.asarray(features[l], np.float64).reshape(self.n_channels, -1).T
                 self.target_sq[l] = np.einsum("pa,pa->p", t, t)
@@ -282,17 +319,33 @@ class ReferenceObjective:
         return out
 
 
-def _gather_pairs(V: np.ndarray, li: np.ndarray, vi: np.ndarray) -> np.ndarray:
-    """V[li, vi] for V [L, N, 3]: a flat row take on V's memory when V is contiguous as
-    [L, N, 3] or as [N, L, 3] (the LBS output's layout); 2-D fancy indexing on the strided view
-    took ~7x longer (54k pairs: 2.5 ms against 0.35 ms)."""
+def _pair_rows(V: np.ndarray, li: np.ndarray, vi: np.ndarray):
+    """(V's memory as [L*N, 3] rows, the row of each (frame, vertex) pair) when V [L, N, 3] is
+    contiguous as [L, N, 3] or as [N, L, 3] (the LBS output's layout); None otherwise."""
     L, N = V.shape[:2]
     if V.flags.c_contiguous:
-        return np.take(V.reshape(L * N, 3), li * N + vi, axis=0)
-    Vt = V.transpose(1, 0, 2)
-    if Vt.flags.c_contiguous:
-        return np.take(Vt.reshape(N * L, 3), vi * L + li, axis=0)
-    return V[li, vi]
+        return V.reshape(L * N, 3), li * N + vi
+    Vt = _frame_major(V)
+    if Vt is not None:
+        return Vt.reshape(N * L, 3), vi * L + li
+    return None
+
+
+def _gather_pairs(V: np.ndarray, li: np.ndarray, vi: np.ndarray) -> np.ndarray:
+    """V[li, vi] for V [L, N, 3]: a flat row take on V's memory (2-D fancy indexing on the
+    strided LBS view took ~7x longer: 54k pairs, 2.5 ms against 0.35 ms)."""
+    flat = _pair_rows(V, li, vi)
+    return V[li, vi] if flat is None else np.take(flat[0], flat[1], axis=0)
+
+
+def _scatter_add_pairs(G: np.ndarray, li: np.ndarray, vi: np.ndarray, g: np.ndarray) -> None:
+    """G[li, vi] += g in place for unique (frame, vertex) pairs, by flat rows as
+    :func:`_gather_pairs` reads them."""
+    flat = _pair_rows(G, li, vi)
+    if flat is None:
+        G[li, vi] += g
+    else:
+        flat[0][flat[1]] += g
 
 
 class CorrespondenceObjective:
@@ -350,8 +403,9 @@ class CorrespondenceObjective:
         if not grad:
             return value, None
         if gV is None:
-            gV = np.zeros(V.shape)
-        gV[li, vi] += self.match_weight * g  # (frame, vertex) pairs are unique
+            gV = np.zeros_like(V, dtype=np.float64)  # in V's memory layout
+        g *= self.match_weight
+        _scatter_add_pairs(gV, li, vi, g)  # (frame, vertex) pairs are unique
         return value, gV
 
     def _regularizer_terms(self, P, V, grad):

@@ -164,3 +164,51 @@ def test_gather_pairs_on_every_layout():
               base.transpose(1, 0, 2)[:, ::2]):
         vv = vi % V.shape[1]
         np.testing.assert_array_equal(_gather_pairs(V, li, vv), V[li, vv])
+
+
+def test_scatter_add_pairs_on_every_layout():
+    from md_classic.objective import _scatter_add_pairs
+
+    rng = np.random.default_rng(6)
+    base = rng.standard_normal((7, 4, 3))
+    flat = rng.choice(28, 15, replace=False)  # unique (frame, vertex) pairs
+    li, vi = flat // 7, flat % 7
+    g = rng.standard_normal((15, 3))
+    for V in (base.transpose(1, 0, 2), np.ascontiguousarray(base.transpose(1, 0, 2)),
+              base.transpose(1, 0, 2)[:, ::-1]):
+        G, want = V.copy(order="K"), np.array(V)
+        want[li, vi] += g
+        _scatter_add_pairs(G, li, vi, g)
+        np.testing.assert_array_equal(G, want)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float16])
+def test_frames_normalised_on_demand_equal_unit_features(case, dtype):
+    from md_classic.correspond import GivenUnitFrame
+    from md_classic.objective import ReferenceObjective
+
+    feats = case.features.astype(dtype)
+    L, A, h, w = feats.shape
+    vis, cam, _ = _setup(case, feats)
+    ref = reproject_reference(case.vertices, case.faces, unit_features(feats[0]).reshape(h, w, A), case.camera)
+    from helpers import OffsetModel
+
+    obj = ReferenceObjective(OffsetModel(case.vertices, case.faces), cam, feats, ref)
+    rng = np.random.default_rng(3)
+    pixels = rng.choice(h * w, 50, replace=False)
+    basis = np.linalg.qr(rng.standard_normal((A, 6)))[0].astype(np.float32)
+    for frames in (UnitFrames(feats), UnitFrames(feats, obj.pixel_norms)):
+        for l in range(L):
+            want = unit_features(feats[l])
+            fr = frames.frame(l)
+            np.testing.assert_array_equal(frames(l), want)
+            np.testing.assert_array_equal(fr.rows(pixels), want[pixels])
+            np.testing.assert_allclose(fr.project(basis), want @ basis, rtol=1e-5, atol=1e-6)
+            given = GivenUnitFrame(want)
+            np.testing.assert_array_equal(given.rows(pixels), want[pixels])
+    # the matches are the same whichever frame reader the matching is given
+    a = match_vertices(case.vertices, vis, cam, UnitFrames(feats, obj.pixel_norms), 0)
+    plain = type("Plain", (), {"n_frames": L, "__call__": lambda self, l: unit_features(feats[l])})()
+    b = match_vertices(case.vertices, vis, cam, plain, 0)
+    np.testing.assert_array_equal(a.uv, b.uv)
+    np.testing.assert_array_equal(a.weight, b.weight)

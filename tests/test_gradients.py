@@ -95,6 +95,30 @@ def test_depth_loss():
     assert err < TOL
 
 
+def test_fused_depth_loss_equals_the_two_calls():
+    z = rng.uniform(1, 3, (4, 11))
+    ref = z[1].mean() - z[1]  # frame 1 in the reference pose: every residual on the kink
+    for zz in (z, np.asarray(z.T.copy()).T):  # contiguous and transposed layouts
+        v, g = losses.depth_loss_and_vjp(zz, ref, 0.01, 2.0)
+        assert v == losses.depth_loss(zz, ref, 0.01)
+        np.testing.assert_array_equal(g, losses.depth_loss_vjp(zz, ref, 0.01, 2.0))
+
+
+def test_view_depth_on_every_layout():
+    from md_classic.objective import depth_gradient_vertices, view_depth
+
+    cam = front_camera()
+    base = rng.standard_normal((9, 4, 3))  # [N, L, 3] memory, the LBS output's layout
+    for V in (base.transpose(1, 0, 2), np.ascontiguousarray(base.transpose(1, 0, 2))):
+        np.testing.assert_allclose(view_depth(V, cam), V @ cam.R[2] + cam.t[2], rtol=1e-14, atol=1e-14)
+        gz = rng.standard_normal(V.shape[:2])
+        gV = depth_gradient_vertices(gz, cam, V)
+        assert gV.strides == V.strides  # laid out as V, so the model's VJP needs no copy
+        np.testing.assert_array_equal(gV, gz[..., None] * cam.R[2])
+        err = check_vjp(lambda x: view_depth(x, cam), lambda x, g: depth_gradient_vertices(g, cam, x), [V])
+        assert err < TOL
+
+
 def test_temporal_basis():
     B = basis.cosine_basis(8, 4, reference_frame=2)
     p0 = rng.standard_normal(5)
