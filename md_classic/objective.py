@@ -22,7 +22,7 @@ from .camera import Camera, pixel_rays
 from .losses import LossWeights
 from .models.base import AnimationModel
 from .raycast import cast_face_ids, ray_barycentrics, ray_barycentrics_vjp
-from .render import EPS, face_gram, foreground_cosine, foreground_cosine_vjp, pixel_target_dots
+from .render import EPS, LazyFaceGram, foreground_cosine, foreground_cosine_vjp, pixel_target_dots
 from .correspond import reprojection_term
 from .reproject import ReferenceFeatures
 
@@ -175,7 +175,7 @@ class ReferenceObjective:
         self.faces = np.asarray(model.faces, dtype=np.int64)
         self.render_faces = reference.render_faces
         self.origin, self.dirs = pixel_rays(camera)
-        self.gram = face_gram(reference.vertex_features, self.faces[self.render_faces])
+        self.gram = LazyFaceGram(reference.vertex_features, self.faces[self.render_faces])
         bg = np.asarray(reference.background, np.float32).reshape(-1, self.n_channels)
         if render_loss == "cosine":
             # unit background [A, h*w] in the features' own layout, float32 (the dot products

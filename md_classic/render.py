@@ -64,10 +64,44 @@ def cosine_distance_vjp(image: np.ndarray, target: np.ndarray, g: np.ndarray) ->
 
 # ------------------------------------------------------------------------------ fast path
 
+GRAM_CHUNK = 256  # faces per block: a [256, 3, 640] float64 block is 3.9 MB
+
+
 def face_gram(vertex_features: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """[M, 3, 3] Gram matrices ``a[v_i] . a[v_j]`` of each face's vertex features (float64)."""
-    f = vertex_features[faces].astype(np.float64)  # [M, 3, A]
-    return np.einsum("mia,mja->mij", f, f)
+    """[M, 3, 3] Gram matrices ``a[v_i] . a[v_j]`` of each face's vertex features (float64).
+
+    Computed in blocks of faces, so no [M, 3, A] float64 copy is made (200 MB for an SMPL-sized
+    mesh at 640 channels); each face's entries are the same sums either way.
+    """
+    out = np.empty((len(faces), 3, 3))
+    for s in range(0, len(faces), GRAM_CHUNK):
+        f = vertex_features[faces[s:s + GRAM_CHUNK]].astype(np.float64)  # [c, 3, A]
+        out[s:s + GRAM_CHUNK] = np.einsum("mia,mja->mij", f, f)
+    return out
+
+
+class LazyFaceGram:
+    """:func:`face_gram` of a fixed face list, computed for a face the first time it is asked
+    for (a fit's final cast sees a fraction of the faces the reference frame renders).
+
+    ``gram[local]`` for local indices [F] into ``faces`` -> [F, 3, 3].
+    """
+
+    def __init__(self, vertex_features: np.ndarray, faces: np.ndarray):
+        self.vertex_features, self.faces = vertex_features, np.asarray(faces)
+        self.values = np.empty((len(self.faces), 3, 3))
+        self.done = np.zeros(len(self.faces), dtype=bool)
+
+    def __len__(self) -> int:
+        return len(self.faces)
+
+    def __getitem__(self, local: np.ndarray) -> np.ndarray:
+        local = np.asarray(local, dtype=np.int64)
+        todo = np.unique(local[~self.done[local]])
+        if len(todo):
+            self.values[todo] = face_gram(self.vertex_features, self.faces[todo])
+            self.done[todo] = True
+        return self.values[local]
 
 
 def pixel_target_dots(vertex_features: np.ndarray, tri: np.ndarray, target: np.ndarray) -> np.ndarray:

@@ -82,3 +82,20 @@ def test_row_kron_is_the_kron_rows():
     ys, xs = np.array([0, 3, 12, 12, 6]), np.array([10, 0, 4, 5, 5])
     want = sp.kron(X, Y, format="csr")[ys * 11 + xs].toarray()
     np.testing.assert_allclose(row_kron(X[ys], Y[xs]).toarray(), want, atol=1e-15)
+
+
+def test_blocked_and_lazy_face_gram_equal_the_formula(monkeypatch):
+    import md_classic.render as render_mod
+    from md_classic.render import LazyFaceGram, face_gram
+
+    rng = np.random.default_rng(4)
+    a = rng.standard_normal((30, 16)).astype(np.float32)
+    faces = rng.integers(0, 30, (50, 3))
+    f = a[faces].astype(np.float64)
+    want = np.einsum("mia,mja->mij", f, f)
+    monkeypatch.setattr(render_mod, "GRAM_CHUNK", 7)  # several blocks, a ragged last one
+    np.testing.assert_array_equal(face_gram(a, faces), want)
+    lazy = LazyFaceGram(a, faces)
+    for local in (np.array([3, 3, 49]), np.arange(0, 50, 2), np.arange(50)[::-1]):
+        np.testing.assert_array_equal(lazy[local], want[local])
+    assert lazy.done.all() and len(lazy) == 50
