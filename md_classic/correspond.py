@@ -8,13 +8,16 @@ vertex into each frame and then fits the pose to those 2-D matches (``objective.
 1. score of vertex n at target pixel p = cos(a_n, t_p) over the whole feature map; because a_n
    is a bilinear mix of reference pixels, scores are computed once per reference footprint pixel
    (``C = F_ref[footprint] @ T_l``) and mixed, which is exact;
-2. the integer argmax is refined to sub-pixel by a 3x3 soft-argmax;
+2. the integer argmax is refined to sub-pixel: the position within one pixel of it whose
+   bilinearly interpolated target feature has the highest cosine (searched on a 1/8-pixel
+   grid; the reference vertex features are bilinear samples as well), or a 3x3 soft-argmax;
 3. forward-backward check: the matched target feature, matched back into the reference frame's
    footprint, must land within ``fb_threshold`` feature pixels of the vertex's own projection;
 4. confidence weight ``cos^4`` of the match.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,7 +81,7 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
                    temperature: float = 0.02, chunk: int = 2048,
                    channels: int | None = None, scores: str = "auto",
                    search: str = "candidates", margin: float = 0.2,
-                   search_channels: int = 32) -> Matches:
+                   search_channels: int = 32, refine: str = "bilinear") -> Matches:
     """Match the reference-visible vertices into every frame.
 
     vertices: [N, 3] mesh in the reference pose; visible: [N] bool (reference visibility);
@@ -100,6 +103,11 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     in the set unless the approximation errs by more than the margin; the matches equal the
     exact search's for all but a few vertices in ten thousand (tests/test_correspond.py,
     benchmarks/speed.py), and a frame with no clear maximum falls back towards the full search.
+    refine: sub-pixel refinement of the integer maximum: ``"bilinear"`` (default: the best
+    bilinearly interpolated position within one pixel, :func:`_bilinear_refine`; median match
+    error 0.58 against 0.76 px for the soft-argmax on the humanoid jump, and lower fit errors on
+    13 of the 16 pose-fitting cases, README) or ``"softargmax"`` (a 3x3 soft-argmax at
+    ``temperature``).
     """
     h, w = camera.image_size
     idx = np.flatnonzero(visible)
@@ -144,6 +152,8 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
         raise ValueError(f"scores must be 'auto', 'pixels' or 'direct', got {scores!r}")
     if search not in ("exact", "candidates"):
         raise ValueError(f"search must be 'exact' or 'candidates', got {search!r}")
+    if refine not in ("bilinear", "softargmax"):
+        raise ValueError(f"refine must be 'bilinear' or 'softargmax', got {refine!r}")
     direct = (n - len(support)) * A_eff < 32 * n if scores == "auto" else scores == "direct"
     if search == "candidates":
         fp = np.flatnonzero(used[support])  # the support pixels the vertices actually sample
@@ -174,17 +184,20 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
                 best = np.argmax(S, axis=1)
                 smax = S[rows, best]
             bx, by = best % w, best // w
-            # 3x3 soft-argmax around the integer maximum (cosine units / temperature)
+            # sub-pixel refinement around the integer maximum from its 3x3 neighbours' scores
             nx = np.clip(bx[:, None] + offsets[None, :, 0], 0, w - 1)
             ny = np.clip(by[:, None] + offsets[None, :, 1], 0, h - 1)
             if search == "candidates":  # the neighbours are in the candidate set by construction
                 nb = S[rows[:, None], column_of[ny * w + nx]] / a_norm[s:e, None]
             else:
                 nb = S[rows[:, None], ny * w + nx] / a_norm[s:e, None]
-            wts = np.exp((nb - nb.max(axis=1, keepdims=True)) / temperature)
-            wts /= wts.sum(axis=1, keepdims=True)
-            uv[l, s:e, 0] = np.sum(wts * nx, axis=1) + 0.5
-            uv[l, s:e, 1] = np.sum(wts * ny, axis=1) + 0.5
+            if refine == "bilinear":
+                uv[l, s:e] = _bilinear_refine(fr, best, bx, by, ny * w + nx, nb)
+            else:
+                wts = np.exp((nb - nb.max(axis=1, keepdims=True)) / temperature)
+                wts /= wts.sum(axis=1, keepdims=True)
+                uv[l, s:e, 0] = np.sum(wts * nx, axis=1) + 0.5
+                uv[l, s:e, 1] = np.sum(wts * ny, axis=1) + 0.5
             cos[l, s:e] = smax / a_norm[s:e]
             # backward match of each matched target pixel: its best reference support pixel
             if C is not None:
@@ -196,6 +209,40 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
     weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information
     return Matches(idx, uv, weight, cos, fb, uv_ref)
+
+
+REFINE_STEPS = 8  # sub-pixel positions per pixel searched by the bilinear refinement
+
+
+@functools.lru_cache(maxsize=4)
+def _bilinear_grid(steps: int = REFINE_STEPS):
+    """Sub-pixel offsets (dx, dy) [g] over +-1 pixel, the bilinear (tent) weights [g, 9] of the
+    3x3 neighbours at each, and their outer products [g, 81] (float32)."""
+    off = np.arange(-steps, steps + 1) / steps
+    dy, dx = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))
+    gy, gx = (a.ravel() for a in np.mgrid[-1:2, -1:2])
+    Wt = (np.maximum(0.0, 1 - np.abs(gx[None] - dx[:, None])) * np.maximum(0.0, 1 - np.abs(gy[None] - dy[:, None])))
+    WW = np.einsum("gi,gj->gij", Wt, Wt).reshape(len(dx), 81)
+    return dx, dy, Wt.astype(np.float32), WW.astype(np.float32)
+
+
+def _bilinear_refine(fr, best, bx, by, patch, nb):
+    """Sub-pixel match: the position within +-1 pixel of the integer maximum whose bilinearly
+    interpolated target feature has the highest cosine with the vertex feature (the reference
+    vertex features are bilinear samples too). patch [c, 9] the 3x3 neighbour pixels, nb [c, 9]
+    their cosines. Returns uv [c, 2] (pixel centres at +0.5)."""
+    dx, dy, Wt, WW = _bilinear_grid()
+    ub, first, inv = np.unique(best, return_index=True, return_inverse=True)
+    P = patch[first]  # [u, 9] one patch per distinct matched pixel
+    up, pinv = np.unique(P, return_inverse=True)
+    Tu = np.ascontiguousarray(fr.rows(up))[pinv.reshape(P.shape)]  # [u, 9, A] float32
+    # float32 throughout (batched BLAS for the neighbour dots): the values only rank grid points
+    G = np.matmul(Tu, Tu.transpose(0, 2, 1)).reshape(len(ub), 81)[inv]  # [c, 81]
+    num = np.asarray(nb, np.float32) @ Wt.T  # [c, g] numerators: bilinear mixes of the cosines
+    den = np.sqrt(np.maximum(G @ WW.T, np.float32(1e-12)))  # norms of the mixed target features
+    f = num / den
+    k = np.argmax(f, axis=1)
+    return np.stack([bx + 0.5 + dx[k], by + 0.5 + dy[k]], axis=1)
 
 
 def principal_directions(x: np.ndarray, k: int) -> np.ndarray:
@@ -237,7 +284,7 @@ class _CandidateSearch:
         else:
             approx = self.ref_k @ fr.project(self.basis).T
         keep = (approx >= approx.max(axis=1, keepdims=True) - self.margin).any(axis=0)
-        # with the 8-neighbours, so the soft-argmax window of any maximum is in the set
+        # with the 8-neighbours, so the refinement window of any maximum is in the set
         U = np.flatnonzero(_dilate(keep.reshape(h, w), 1).ravel())
         column = np.full(h * w, -1, dtype=np.int64)
         column[U] = np.arange(len(U))

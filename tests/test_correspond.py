@@ -212,3 +212,19 @@ def test_frames_normalised_on_demand_equal_unit_features(case, dtype):
     b = match_vertices(case.vertices, vis, cam, plain, 0)
     np.testing.assert_array_equal(a.uv, b.uv)
     np.testing.assert_array_equal(a.weight, b.weight)
+
+
+def test_bilinear_refinement_is_closer_than_the_soft_argmax(case):
+    vis, cam, frames = _setup(case)
+    err = {}
+    for refine in ("bilinear", "softargmax"):
+        m = match_vertices(case.vertices, vis, cam, frames, 0, refine=refine)
+        e = []
+        for l in range(1, 5):
+            kept = m.weight[l] > 0
+            true_uv, _ = project(case.gt_frames[l][m.vertices], cam)
+            e.append(np.linalg.norm(m.uv[l] - true_uv, axis=1)[kept])
+        err[refine] = np.median(np.concatenate(e))
+    assert err["bilinear"] < 0.9 * err["softargmax"], err
+    with pytest.raises(ValueError, match="refine"):
+        match_vertices(case.vertices, vis, cam, frames, 0, refine="quadratic")
