@@ -69,7 +69,10 @@ def rgb_video(case, fs=None, noise=0.02, seed=0):
                                 background=bg, seed=seed, normalize=False)
 
 
-def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16):
+SECOND_VIEW_AZIMUTH = 90.0  # --views: the second camera, this many degrees further around
+
+
+def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16, view2=False):
     from md_classic.models.gltf_skin import load_gltf_skin, posed_at, sample_animation
 
     path = DATA / "cesium_man" / "CesiumMan.glb"
@@ -82,19 +85,30 @@ def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16):
     params = sample_animation(asset, 0, times)
     V = model.to_asset_units(model.vertices(params))
     J = model.joints(params)
-    cam = _camera_at((V[0].min(0) + V[0].max(0)) / 2, 2.6, (fs[0] * 8, fs[1] * 8))
-    return {"mesh": posed_at(asset, 0, times[0]), "model": "skin", "camera": cam,
+    centre = (V[0].min(0) + V[0].max(0)) / 2
+    cam = _camera_at(centre, 2.6, (fs[0] * 8, fs[1] * 8))
+    case = {"mesh": posed_at(asset, 0, times[0]), "model": "skin", "camera": cam,
             "features": _video(V, model.faces, V[0], cam, fs, channels, noise),
             "gt_vertices": V, "gt_joints": J, "faces": model.faces}
+    if view2:
+        cam2 = _camera_at(centre, 2.6, (fs[0] * 8, fs[1] * 8), azim=30.0 + SECOND_VIEW_AZIMUTH)
+        case["views"] = [(cam2, _video(V, model.faces, V[0], cam2, fs, channels, noise))]
+    return case
 
 
 def case_rig(kind, motion):
-    def build(noise, fs=(88, 160), channels=64, L=16):
+    def build(noise, fs=(88, 160), channels=64, L=16, view2=False):
         try:
             from md_classic.synthetic_rigs import make_rig_case
         except ImportError:
             return None
         c = make_rig_case(kind, motion, n_frames=L, feature_size=fs, n_channels=channels, noise=noise)
+        views = None
+        if view2:  # the same motion and features from a camera further around
+            az = {"humanoid": 30.0, "quadruped": 55.0}[kind] + SECOND_VIEW_AZIMUTH
+            c2 = make_rig_case(kind, motion, n_frames=L, feature_size=fs, n_channels=channels, noise=noise,
+                               azimuth_deg=az)
+            views = [(c2.camera, c2.features)]
         asset = getattr(c, "asset", None)
         if asset is None:
             import tempfile
@@ -105,12 +119,15 @@ def case_rig(kind, motion):
             d = tempfile.mkdtemp()
             write_rig_glb(os.path.join(d, "rig.glb"), c.rig)
             asset = load_gltf_skin(os.path.join(d, "rig.glb"))
-        return {"mesh": asset, "model": "skin", "camera": c.camera, "features": c.features,
+        case = {"mesh": asset, "model": "skin", "camera": c.camera, "features": c.features,
                 "gt_vertices": c.gt_vertices, "gt_joints": c.gt_joints, "faces": c.model.faces}
+        if views:
+            case["views"] = views
+        return case
     return build
 
 
-def case_creature_bend(noise, fs=(88, 160), channels=64, L=16):
+def case_creature_bend(noise, fs=(88, 160), channels=64, L=16, view2=False):
     from md_classic.synthetic import make_case
 
     c = make_case(n_frames=L, feature_size=fs, n_channels=channels, noise=noise)
@@ -118,7 +135,7 @@ def case_creature_bend(noise, fs=(88, 160), channels=64, L=16):
             "gt_vertices": c.gt_frames, "gt_joints": None, "faces": c.faces}
 
 
-def case_tube_bend(noise, fs=(88, 160), channels=64, L=16):
+def case_tube_bend(noise, fs=(88, 160), channels=64, L=16, view2=False):
     """A procedural tube (capped cylinder, 4.1k vertices) bending sideways and towards the
     camera, more with height, and twisting a little: a non-rigid NJF case with no rig."""
     import trimesh
@@ -137,13 +154,18 @@ def case_tube_bend(noise, fs=(88, 160), channels=64, L=16):
         frames.append(np.stack([xr * np.cos(t) - r * np.sin(t), xr * np.sin(t) + r * np.cos(t),
                                 zr + 0.3 * a * r], 1))
     frames = np.stack(frames)
-    cam = _camera_at((V0.min(0) + V0.max(0)) / 2, 4.0, (fs[0] * 8, fs[1] * 8))
-    return {"mesh": (V0, F), "model": "njf", "camera": cam,
+    centre = (V0.min(0) + V0.max(0)) / 2
+    cam = _camera_at(centre, 4.0, (fs[0] * 8, fs[1] * 8))
+    case = {"mesh": (V0, F), "model": "njf", "camera": cam,
             "features": _video(frames, F, V0, cam, fs, channels, noise),
             "gt_vertices": frames, "gt_joints": None, "faces": F}
+    if view2:
+        cam2 = _camera_at(centre, 4.0, (fs[0] * 8, fs[1] * 8), azim=30.0 + SECOND_VIEW_AZIMUTH)
+        case["views"] = [(cam2, _video(frames, F, V0, cam2, fs, channels, noise))]
+    return case
 
 
-def case_bunny_bend(noise, fs=(88, 160), channels=64, L=16):
+def case_bunny_bend(noise, fs=(88, 160), channels=64, L=16, view2=False):
     from md_classic.camera import load_camera
     from md_classic.io.mesh import load_mesh, normalize_like_reference
 
@@ -229,7 +251,8 @@ def run_torch(case, iters, threads=None):
 # (row, README column): the table's column order
 TABLE_ROWS = (("torch_published", "published optimiser (torch)"), ("md_reference", "reference objective"),
               ("rgb_mse", "RGB (MSE)"), ("md_per_face", "correspondence, per-face NJF"),
-              ("md_default", "default (correspondence)"), ("md_match_pca", "default, PCA matching"))
+              ("md_default", "default (correspondence)"), ("md_match_pca", "default, PCA matching"),
+              ("md_two_views", "default, two views"))
 
 
 def markdown_table(results) -> str:
@@ -279,6 +302,9 @@ def main(argv=None):
     ap.add_argument("--channels", type=int, default=64, help="feature channels of the cases (default 64)")
     ap.add_argument("--match-channels", type=int, default=None,
                     help="also run the default fit with this channel compression of the matching (row md_match_pca)")
+    ap.add_argument("--views", action="store_true",
+                    help="also fit with a second camera 90 degrees further around (row md_two_views; "
+                         "CesiumMan, the rigs and the tube)")
     ap.add_argument("--quick", action="store_true",
                     help="smaller cases (8 frames, 44x80 features, 32 channels): a smoke run, not the README's numbers")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/pose_fitting.json, "
@@ -304,7 +330,8 @@ def main(argv=None):
     results = []
     for name in args.cases.split(","):
         for noise in (float(x) for x in args.noise.split(",")):
-            case = CASES[name](noise, **QUICK) if args.quick else CASES[name](noise, channels=args.channels)
+            size = dict(QUICK) if args.quick else {"channels": args.channels}
+            case = CASES[name](noise, view2=args.views, **size)
             if case is None:
                 print(f"{name}: skipped (data or module not available)", flush=True)
                 continue
@@ -326,6 +353,8 @@ def main(argv=None):
                 rows["md_default"] = rows["md_correspondence"]  # the default objective
             if args.match_channels:
                 rows["md_match_pca"] = run_md(case, "correspondence", match_channels=args.match_channels)
+            if args.views and case.get("views"):
+                rows["md_two_views"] = run_md(case, "correspondence", views=case["views"])
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"
             base = rows["static"][key]
             for rname, m in rows.items():

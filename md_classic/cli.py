@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
                         '{"convention": "opencv", K, R, t, image_size}')
     f.add_argument("--features", required=True,
                    help="feature video [L, A, h, w]: .npy, .npz (key features), .safetensors or torch .pt")
+    f.add_argument("--view", nargs=2, action="append", metavar=("CAMERA", "FEATURES"), default=None,
+                   help="a further view of the same motion (its camera JSON and feature video; "
+                        "repeatable; correspondence objective): pins down motion along the first "
+                        "camera's axis")
     f.add_argument("--out", required=True, help="output directory (replaced atomically)")
     f.add_argument("--reference-frame", type=int, default=0, help="frame the mesh's pose matches (default 0)")
     f.add_argument("--image-size", default=None,
@@ -115,7 +119,8 @@ def _run_fit(args) -> int:
                  n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
                  backend=args.backend, progress=not args.quiet, njf_handles=args.njf_handles,
                  match_channels=args.match_channels, match_search=args.match_search,
-                 fit_vertices=None if args.fit_vertices == 0 else args.fit_vertices)
+                 fit_vertices=None if args.fit_vertices == 0 else args.fit_vertices,
+                 views=[tuple(v) for v in args.view or []])
     result.save(args.out, fps=args.fps, preview=not args.no_preview)
     print(f"md-classic: {len(result.vertices)} frames, loss {result.loss:.5f} "
           f"(render {result.terms.get('render', float('nan')):.5f}), mean fit error "

@@ -226,6 +226,50 @@ class FitProblem:
     reference_frame: int
     normalization: dict
     timings: dict
+    normalise: bool = False  # the camera is a params.json one (it looks at the normalised mesh)
+
+
+@dataclass
+class ExtraView:
+    """A further view of the motion (:func:`fit` ``views``): its camera at feature resolution in
+    the fitting frame, its reprojected reference features and its matches."""
+
+    camera: Camera
+    reference: object
+    matches: object
+    camera_name: str | None
+    features_name: str | None
+
+
+def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: str = "embreex",
+               match_channels=None, match_search: str = "candidates") -> ExtraView:
+    """Load and check a further view (camera, features) of the problem's motion, reproject its
+    reference frame and match the vertices it sees into its frames."""
+    _, _, _, cam_video, normalise, camera_name, feats, features_name = \
+        _load_inputs(None, camera, features, image_size, load_mesh_file=False)
+    if normalise != prob.normalise:
+        raise InputError(camera_name, "every view's camera must use the same convention as the first "
+                                      "(all params.json, or all opencv/Camera objects)")
+    L, A, h, w = feats.shape
+    if L != prob.features.shape[0]:
+        raise InputError(features_name, f"this view's video has {L} frames, the first view's "
+                                        f"{prob.features.shape[0]}: views must show the same frames")
+    built, ref_frame = prob.built, prob.reference_frame
+    if not normalise:  # opencv cameras are in the input's coordinates, as the first view's
+        from .models.build import camera_to_fitting_frame
+
+        cam_video = camera_to_fitting_frame(cam_video, built.scale, built.offset)
+    anim = built.model
+    V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
+    reference = reproject_reference(V_fit, F_fit, unit_features(feats[ref_frame]).reshape(h, w, A),
+                                    cam_video, backend)
+    if not reference.visible_vertices.any():
+        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
+                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
+    cam_feat = cam_video.scaled((h, w))
+    matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats), ref_frame,
+                             channels=match_channels, search=match_search)
+    return ExtraView(cam_feat, reference, matches, camera_name, features_name)
 
 
 def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
@@ -268,7 +312,8 @@ def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame
                                  render_loss=render_loss)
     timings["reprojection"] = time.perf_counter() - t
 
-    return FitProblem(built, ref_obj, reference, cam_feat, feats, reference_frame, normalization, timings)
+    return FitProblem(built, ref_obj, reference, cam_feat, feats, reference_frame, normalization, timings,
+                      normalise=bool(normalise))
 
 
 def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
@@ -280,7 +325,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         objective: str | None = None, render_loss: str = "cosine",
         njf_handles: int | None = None, match_channels: int | None = None,
         match_search: str = "candidates", fit_vertices: int | None = None,
-        acceleration_weight: float | None = None) -> FitResult:
+        acceleration_weight: float | None = None, views=None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -315,6 +360,12 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     acceleration_weight: correspondence fits: weight of the temporal acceleration prior on the
     joint rotations (:func:`~md_classic.losses.acceleration_loss`; default ``RIG_ACCELERATION_WEIGHT`` for rigs,
     0 for NJF).
+    views: further views of the same motion, a list of ``(camera, features)`` pairs (paths or
+    objects as ``camera`` / ``features``; same frames, same reference frame, the same camera
+    convention): the correspondence fit adds each view's match term (:func:`setup_view`), which
+    pins down motion along the first camera's axis. The exact reference objective, the fit
+    error and the quality signal stay those of the first view; the report adds each view's
+    match statistics.
     """
     t_start = time.perf_counter()
     timings = {}
@@ -335,6 +386,11 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         raise InputError(None, f"match_search must be 'candidates' or 'exact', got {match_search!r}")
     if match_channels is not None and int(match_channels) < 1:
         raise InputError(None, f"match_channels must be >= 1 (or None for the exact search), got {match_channels}")
+    views = list(views or [])
+    if any(not isinstance(v, (tuple, list)) or len(v) != 2 for v in views):
+        raise InputError(None, "views must be a list of (camera, features) pairs")
+    if views and objective != "correspondence":
+        raise InputError(None, f"several views are fitted by the correspondence objective only, not {objective!r}")
     prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
                          image_size=image_size, weights=weights, max_vertices=max_vertices,
                          backend=backend, betas=betas, render_loss=render_loss)
@@ -351,7 +407,12 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     # Matches serve the correspondence fit and, for every fit, the quality signal.
     matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats, ref_obj.pixel_norms),
                              reference_frame, channels=match_channels, search=match_search)
+    extra_views = [setup_view(prob, c, f, image_size=image_size, backend=backend, match_channels=match_channels,
+                              match_search=match_search) for c, f in views]
     timings["matching"] = time.perf_counter() - t
+    if extra_views:
+        extra["views"] = 1 + len(extra_views)
+        extra["view_match_stats"] = [v.matches.stats() for v in extra_views]
     if match_channels:
         extra["match_channels"] = int(match_channels)
     if objective.startswith("correspondence"):
@@ -370,11 +431,13 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
             corr_weights = LossWeights(depth=RIG_CORRESPONDENCE_DEPTH_WEIGHT)
             extra["correspondence_weights"] = asdict(corr_weights)
         obj_model, obj_matches = fit_model, matches
+        view_pairs = [(v.camera, v.matches) for v in extra_views]
         if fit_vertices is not None and int(fit_vertices) < len(V_fit) and not isometry_weight:
             from .models.njf_handles import farthest_point_sampling
 
             rows = np.sort(farthest_point_sampling(V_fit, int(fit_vertices)))
             obj_model, obj_matches = fit_model.vertex_subset(rows), matches.subset(rows)
+            view_pairs = [(c, m.subset(rows)) for c, m in view_pairs]
             extra["fit_vertices"] = int(len(rows))
         accel_weight = acceleration_weight
         if accel_weight is None:
@@ -384,7 +447,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         corr = CorrespondenceObjective(obj_model, cam_feat, obj_matches, corr_weights, match_weight=match_weight,
                                        isometry_weight=isometry_weight,
                                        acceleration_weight=accel_weight,
-                                       acceleration_groups=RIG_ACCELERATION_GROUPS)
+                                       acceleration_groups=RIG_ACCELERATION_GROUPS, views=view_pairs)
         res = minimize_smooth(corr, B, smooth_options, progress=progress)
         if fit_model is not anim:  # back to the full per-face NJF parameters
             res.params = fit_model.full_params(res.params)

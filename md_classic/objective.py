@@ -354,12 +354,15 @@ class CorrespondenceObjective:
     ``L = w_c * mean_w rho(|pi(V^l_n) - m^l_n| / sigma) + L_depth + L_smooth + L_fidelity
     (+ L_jacobian)``, the mean weighted by the match confidences over the window's frames.
     matches: :class:`~md_classic.correspond.Matches` in feature pixels of ``camera``.
+    views: further ``(camera, matches)`` pairs of the same motion seen from other cameras; each
+    adds its own match term (``matches_view2``, ...), the regularisers (the depth term along the
+    first camera's axis) count once.
     """
 
     def __init__(self, model: AnimationModel, camera: Camera, matches, weights: LossWeights | None = None,
                  match_weight: float = 1.0, robust: str = "huber", scale: float = 1.0,
                  isometry_weight: float = 0.0, acceleration_weight: float = 0.0,
-                 acceleration_groups=None):
+                 acceleration_groups=None, views=()):
         self.model = model
         self.isometry_weight = float(isometry_weight)
         # optional temporal prior (losses.acceleration_loss) on the named groups (None: all)
@@ -380,24 +383,29 @@ class CorrespondenceObjective:
         self.n_frames = matches.uv.shape[0]
         self.reference_delta = reference_depth_delta(model, camera)
         self.n_evaluations = 0
-        self._pairs = (None, None)  # (window frames, the window's weight > 0 matches)
+        self.views = [(camera, matches)] + [(c, m) for c, m in views]
+        for c, m in self.views[1:]:
+            if m.uv.shape[0] != self.n_frames:
+                raise ValueError(f"every view needs matches for {self.n_frames} frames, got {m.uv.shape[0]}")
+        self._pairs = [(None, None)] * len(self.views)  # per view: (window frames, its weight > 0 matches)
 
-    def _window_matches(self, frames):
-        """(frame index within the window [m], vertex [m], target uv [m, 2], weight [m]) of the
-        matches with weight > 0 (rejected ones and the pinned frame carry nothing); built once
-        per window."""
+    def _window_matches(self, frames, view: int = 0):
+        """(frame index within the window [m], vertex [m], target uv [m, 2], weight [m]) of a
+        view's matches with weight > 0 (rejected ones and the pinned frame carry nothing); built
+        once per window."""
         key = tuple(np.asarray(frames).tolist())
-        if self._pairs[0] != key:
-            w = self.matches.weight[frames]
+        if self._pairs[view][0] != key:
+            matches = self.views[view][1]
+            w = matches.weight[frames]
             li, ni = np.nonzero(w > 0)
-            self._pairs = (key, (li, self.matches.vertices[ni], self.matches.uv[frames][li, ni], w[li, ni]))
-        return self._pairs[1]
+            self._pairs[view] = (key, (li, matches.vertices[ni], matches.uv[frames][li, ni], w[li, ni]))
+        return self._pairs[view][1]
 
-    def _match_term(self, V, frames, grad, gV=None):
-        """(match term value, dL/dV [Lw, N, 3] or None) for the window's posed vertices V; the
-        gradient is added into ``gV`` when given (saves a full-size temporary)."""
-        li, vi, tgt, wgt = self._window_matches(frames)
-        value, g = reprojection_term(_gather_pairs(V, li, vi), self.camera, tgt, wgt, self.robust,
+    def _match_term(self, V, frames, grad, gV=None, view: int = 0):
+        """(match term value of a view, dL/dV [Lw, N, 3] or None) for the window's posed vertices
+        V; the gradient is added into ``gV`` when given (saves a full-size temporary)."""
+        li, vi, tgt, wgt = self._window_matches(frames, view)
+        value, g = reprojection_term(_gather_pairs(V, li, vi), self.views[view][0], tgt, wgt, self.robust,
                                      self.scale, grad)
         value *= self.match_weight
         if not grad:
@@ -424,12 +432,21 @@ class CorrespondenceObjective:
                 gP = gP + losses.isometry_loss_vjp(P, jgrp, self._normals, self.isometry_weight)
         return terms, gV, gP
 
+    def _match_terms(self, V, frames, grad, gV=None):
+        """({"matches": first view's, "matches_view2": ..., ...}, summed dL/dV or None)."""
+        terms = {}
+        for k in range(len(self.views)):
+            v, gV = self._match_term(V, frames, grad, gV, view=k)
+            terms["matches" if k == 0 else f"matches_view{k + 1}"] = v
+        return terms, gV
+
     def match_value_and_grad(self, params: np.ndarray, frames=None, grad: bool = True):
-        """The match term alone over ``frames``: (value, gradient [L, P] or None)."""
+        """The match terms alone (all views) over ``frames``: (value, gradient [L, P] or None)."""
         frames = np.arange(self.n_frames) if frames is None else np.asarray(frames)
         P = params[frames]
         V = self.model.vertices(P)
-        value, gV = self._match_term(V, frames, grad)
+        terms, gV = self._match_terms(V, frames, grad)
+        value = float(sum(terms.values()))
         if not grad:
             return value, None
         G = np.zeros_like(params, dtype=np.float64)
@@ -442,8 +459,8 @@ class CorrespondenceObjective:
         P = params[frames]
         V = self.model.vertices(P)
         terms, gV, gP_reg = self._regularizer_terms(P, V, grad)
-        match, gV = self._match_term(V, frames, grad, gV)  # adds into the regularisers' dL/dV
-        terms = {"matches": match, **terms}
+        match, gV = self._match_terms(V, frames, grad, gV)  # adds into the regularisers' dL/dV
+        terms = {**match, **terms}
         value = float(sum(terms.values()))
         self.n_evaluations += 1
         if not grad:
