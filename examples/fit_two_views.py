@@ -1,0 +1,30 @@
+"""Fit a procedural rigged humanoid's jump from one camera, then from two, and compare.
+
+One view leaves motion along its camera axis open (here: which way the knees bend); a second
+camera of the same motion pins it down.
+
+    python examples/fit_two_views.py [out_dir]
+"""
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+import md_classic
+from md_classic.metrics import mpjpe
+from md_classic.synthetic_rigs import make_rig_case, write_rig_glb
+
+size = dict(n_frames=12, feature_size=(44, 80), n_channels=32, noise=0.02)
+front = make_rig_case("humanoid", "jump", **size)                    # camera 30 degrees around
+side = make_rig_case("humanoid", "jump", azimuth_deg=120.0, **size)  # the same motion, 90 degrees further
+rig = os.path.join(tempfile.mkdtemp(), "rig.glb")
+write_rig_glb(rig, front.rig)
+
+static = np.repeat(front.gt_joints[:1], len(front.gt_joints), 0)
+base = mpjpe(static, front.gt_joints)[1:].mean()
+for label, views in (("one view", None), ("two views", [(side.camera, side.features)])):
+    result = md_classic.fit(rig, front.camera, front.features, model="skin", views=views, progress=False)
+    ratio = mpjpe(result.joints, front.gt_joints)[1:].mean() / base
+    print(f"{label}: MPJPE {100 * ratio * base:.1f} cm = {ratio:.2f} of the static first frame's")
+result.save(sys.argv[1] if len(sys.argv) > 1 else "fit_two_views_out")
