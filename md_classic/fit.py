@@ -254,11 +254,10 @@ def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: 
     if L != prob.features.shape[0]:
         raise InputError(features_name, f"this view's video has {L} frames, the first view's "
                                         f"{prob.features.shape[0]}: views must show the same frames")
-    built, ref_frame = prob.built, prob.reference_frame
-    if not normalise:  # opencv cameras are in the input's coordinates, as the first view's
-        from .models.build import camera_to_fitting_frame
+    from .models.build import fitting_frame_camera
 
-        cam_video = camera_to_fitting_frame(cam_video, built.scale, built.offset)
+    built, ref_frame = prob.built, prob.reference_frame
+    cam_video = fitting_frame_camera(cam_video, normalise, built.scale, built.offset)
     anim = built.model
     V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
     reference = reproject_reference(V_fit, F_fit, unit_features(feats[ref_frame]).reshape(h, w, A),

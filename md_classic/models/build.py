@@ -67,7 +67,8 @@ def build_njf(vertices, faces, camera: Camera, normalise: bool, max_vertices: in
                       list(prepared.notes), kept_vertex_index=prepared.kept_vertex_index)
 
 
-def _rig_frame(camera: Camera, normalise: bool, scale, offset):
+def fitting_frame_camera(camera: Camera, normalise: bool, scale, offset):
+    """The video camera in the fitting frame ``u = scale * x + offset`` (any model)."""
     # params.json cameras look at the normalised mesh already; opencv cameras are given in the
     # asset's units and move into the (always normalised) fitting frame.
     return camera if normalise else camera_to_fitting_frame(camera, scale, offset)
@@ -93,7 +94,7 @@ def build_skin(path, camera: Camera, normalise: bool) -> BuiltModel:
         R, t = model.local_transforms(params)
         write_skinned_glb(p, asset, R, t, fps=fps)
 
-    return BuiltModel(model, float(scale), np.asarray(offset, float), _rig_frame(camera, normalise, scale, offset),
+    return BuiltModel(model, float(scale), np.asarray(offset, float), fitting_frame_camera(camera, normalise, scale, offset),
                       np.asarray(model.faces, np.int64), list(getattr(asset, "notes", [])), write_glb,
                       model.joints, list(model.joint_names))
 
@@ -144,6 +145,6 @@ def build_body_model(path, kind: str, camera: Camera, normalise: bool, betas=Non
     except ImportError:
         notes.append("animation.glb written as morph targets (skeletal export for body models unavailable)")
     return BuiltModel(model, float(model.scale), np.asarray(model.offset, float),
-                      _rig_frame(camera, normalise, model.scale, model.offset),
+                      fitting_frame_camera(camera, normalise, model.scale, model.offset),
                       np.asarray(model.faces, np.int64), notes, write_glb, model.joints,
                       list(model.joint_names))
