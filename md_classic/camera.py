@@ -76,7 +76,12 @@ def view_to_pixels(x: np.ndarray, camera: Camera) -> np.ndarray:
     K = camera.K.astype(x.dtype, copy=False)
     inv_z = 1.0 / x[..., 2]
     a, b = x[..., 0] * inv_z, x[..., 1] * inv_z
-    return np.stack([K[0, 0] * a + K[0, 1] * b + K[0, 2], K[1, 1] * b + K[1, 2]], axis=-1)
+    # written per coordinate into one output (np.stack of the two made up a third of the
+    # correspondence objective's reprojection time)
+    uv = np.empty(x.shape[:-1] + (2,), dtype=K.dtype)
+    uv[..., 0] = K[0, 0] * a + K[0, 1] * b + K[0, 2]
+    uv[..., 1] = K[1, 1] * b + K[1, 2]
+    return uv
 
 
 def view_to_pixels_vjp(x: np.ndarray, camera: Camera, g_uv: np.ndarray) -> np.ndarray:
@@ -88,7 +93,11 @@ def view_to_pixels_vjp(x: np.ndarray, camera: Camera, g_uv: np.ndarray) -> np.nd
     # u = K00 a + K01 b + K02, v = K11 b + K12, a = x/z, b = y/z
     ga = K[0, 0] * gu
     gb = K[0, 1] * gu + K[1, 1] * gv
-    return np.stack([ga * inv_z, gb * inv_z, -(ga * a + gb * b) * inv_z], axis=-1)
+    gx = np.empty(ga.shape + (3,), dtype=ga.dtype)
+    np.multiply(ga, inv_z, out=gx[..., 0])
+    np.multiply(gb, inv_z, out=gx[..., 1])
+    np.multiply(-(ga * a + gb * b), inv_z, out=gx[..., 2])
+    return gx
 
 
 def project(points: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .camera import Camera, project, to_view, to_view_vjp
+from .camera import Camera, project, to_view, to_view_vjp, view_to_pixels, view_to_pixels_vjp
 from .render import EPS
 from .reproject import bilinear_weights
 
@@ -307,8 +307,9 @@ class FrameFeatures:
 
     X: [A, h*w] float32 raw features (the file's layout); norms: [h*w] float32 pixel norms. The
     candidate search reads a few thousand of a frame's pixels at full channels, so normalising
-    the whole frame (a write of the [h*w, A] map) is skipped; every accessor gives the numbers
-    of :func:`~md_classic.objective.unit_features`.
+    the whole frame (a write of the [h*w, A] map) is skipped; :meth:`unit` and :meth:`rows` give
+    :func:`~md_classic.objective.unit_features`' numbers bit for bit, :meth:`project` its product
+    with a basis up to rounding.
     """
 
     def __init__(self, X: np.ndarray, norms: np.ndarray):
@@ -437,26 +438,17 @@ def reprojection_term(points: np.ndarray, camera: Camera, target: np.ndarray, we
     the loss is normalised by the weights' sum either way). Returns (value, g_points [m, 3] or
     None).
     """
-    # The projection and its VJP written out per coordinate (the same arithmetic as
-    # to_view / view_to_pixels and their VJPs): no [m, 2] stacks or broadcast products with a
-    # length-2 or -3 inner axis, which made up most of this function's time.
     x = to_view(points, camera)  # one view-space transform serves value and gradient
-    K = camera.K
-    inv_z = 1.0 / x[:, 2]
-    a, b = x[:, 0] * inv_z, x[:, 1] * inv_z
-    ru = K[0, 0] * a + K[0, 1] * b + K[0, 2] - target[:, 0]
-    rv = K[1, 1] * b + K[1, 2] - target[:, 1]
+    r = view_to_pixels(x, camera)
+    r -= target
+    ru, rv = r[:, 0], r[:, 1]
     e2 = ru * ru + rv * rv
     rho, drho = ROBUST[robust](e2, scale)
     norm = 1.0 / max(float(weight.sum()), 1e-12)
     value = float(np.dot(weight, rho) * norm)
     if not grad:
         return value, None
-    c = (2.0 * norm) * weight * drho  # d value / d e2 times 2: g_uv = c * r
-    ga = K[0, 0] * (c * ru)
-    gb = K[0, 1] * (c * ru) + K[1, 1] * (c * rv)
-    g_view = np.empty_like(x)
-    np.multiply(ga, inv_z, out=g_view[:, 0])
-    np.multiply(gb, inv_z, out=g_view[:, 1])
-    np.multiply(-(ga * a + gb * b), inv_z, out=g_view[:, 2])
-    return value, to_view_vjp(points, camera, g_view)
+    c = (2.0 * norm) * weight * drho
+    ru *= c  # r becomes d value / d uv = c r, in place (no [m, 2] broadcast temporaries)
+    rv *= c
+    return value, to_view_vjp(points, camera, view_to_pixels_vjp(x, camera, r))

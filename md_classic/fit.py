@@ -25,7 +25,7 @@ from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_
 from .quality import frame_quality
 from .reproject import reproject_reference
 
-from .models.build import MODELS
+from .models.build import MODELS, fitting_frame_camera
 OBJECTIVES = ("correspondence", "correspondence+render", "reference")
 # Rigs, correspondence fits: the depth regulariser (relative view depths kept as in the
 # reference frame) at 30x the torch weight resolves part of the depth ambiguity of 2-D matches
@@ -229,6 +229,23 @@ class FitProblem:
     normalise: bool = False  # the camera is a params.json one (it looks at the normalised mesh)
 
 
+def _reproject_view(model, feats, reference_frame, cam_video, backend, camera_name, render_loss="cosine"):
+    """The :class:`~md_classic.reproject.ReferenceFeatures` of one view (its reference frame
+    of feats [L, A, h, w] seen by cam_video, the camera at video resolution in the fitting
+    frame); an input error naming the camera if it sees none of the mesh."""
+    L, A, h, w = feats.shape
+    if render_loss == "mse":  # RGB baseline: raw colours, no per-pixel normalisation
+        ref_map = np.asarray(feats[reference_frame], np.float32).reshape(A, -1).T.reshape(h, w, A)
+    else:
+        ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
+    reference = reproject_reference(np.asarray(model.rest_vertices, np.float64),
+                                    np.asarray(model.faces, np.int64), ref_map, cam_video, backend)
+    if not reference.visible_vertices.any():
+        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
+                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
+    return reference
+
+
 @dataclass
 class ExtraView:
     """A further view of the motion (:func:`fit` ``views``): its camera at feature resolution in
@@ -254,20 +271,12 @@ def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: 
     if L != prob.features.shape[0]:
         raise InputError(features_name, f"this view's video has {L} frames, the first view's "
                                         f"{prob.features.shape[0]}: views must show the same frames")
-    from .models.build import fitting_frame_camera
-
     built, ref_frame = prob.built, prob.reference_frame
     cam_video = fitting_frame_camera(cam_video, normalise, built.scale, built.offset)
-    anim = built.model
-    V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
-    reference = reproject_reference(V_fit, F_fit, unit_features(feats[ref_frame]).reshape(h, w, A),
-                                    cam_video, backend)
-    if not reference.visible_vertices.any():
-        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
-                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
+    reference = _reproject_view(built.model, feats, ref_frame, cam_video, backend, camera_name)
     cam_feat = cam_video.scaled((h, w))
-    matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats), ref_frame,
-                             channels=match_channels, search=match_search)
+    matches = match_vertices(built.model.rest_vertices, reference.visible_vertices, cam_feat, UnitFrames(feats),
+                             ref_frame, channels=match_channels, search=match_search)
     return ExtraView(cam_feat, reference, matches, camera_name, features_name)
 
 
@@ -289,20 +298,12 @@ def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame
     t = time.perf_counter()
     built = _build_model(model, mesh, V_in, F_in, cam_video, normalise, max_vertices, betas)
     anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
-    V_fit, F_fit = np.asarray(anim.rest_vertices, np.float64), np.asarray(anim.faces, np.int64)
     normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
                      "note": "fitting frame = input * scale + offset"}
     timings["model_setup"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    if render_loss == "mse":  # RGB baseline: raw colours, no per-pixel normalisation
-        ref_map = np.asarray(feats[reference_frame], np.float32).reshape(A, -1).T.reshape(h, w, A)
-    else:
-        ref_map = unit_features(feats[reference_frame]).reshape(h, w, A)
-    reference = reproject_reference(V_fit, F_fit, ref_map, cam_video, backend)
-    if not reference.visible_vertices.any():
-        raise InputError(camera_name, "the camera sees none of the mesh (no pixel of the "
-                                      f"{cam_video.image_size[0]}x{cam_video.image_size[1]} image hits it)")
+    reference = _reproject_view(anim, feats, reference_frame, cam_video, backend, camera_name, render_loss)
     if len(reference.render_faces) == 0:
         raise InputError(camera_name, "the camera sees too little of the mesh: no face has all "
                                       "three vertices visible")

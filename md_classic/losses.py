@@ -52,29 +52,25 @@ def depth_loss(view_z: np.ndarray, reference_delta: np.ndarray, weight: float) -
 def depth_loss_vjp(view_z: np.ndarray, reference_delta: np.ndarray, weight: float,
                    g: float = 1.0) -> np.ndarray:
     """Gradient of :func:`depth_loss` w.r.t. ``view_z``: [L, N]."""
-    L, N = view_z.shape
-    delta = view_z.mean(axis=1, keepdims=True) - view_z
-    d = delta - reference_delta
-    # Subgradient 0 within DEPTH_KINK_TOL of the kink, not only at exactly 0: at p_init every
-    # vertex sits on the kink, and whether d comes out as 0 or +-1e-17 depends on how a BLAS
-    # kernel happened to round (frame count, dense or sparse skinning), which sent otherwise
-    # identical fits down different paths (tests/test_fit_rigs.py, the cm/m check).
-    s = g * weight * np.where(np.abs(d) > DEPTH_KINK_TOL, _sign(d), 0.0) / (L * N)
-    # delta_n = mean(z) - z_n: d/dz_m = 1/N - [n == m]
-    return s.sum(axis=1, keepdims=True) / N - s
+    return depth_loss_and_vjp(view_z, reference_delta, weight, g)[1]
 
 
 def depth_loss_and_vjp(view_z: np.ndarray, reference_delta: np.ndarray, weight: float,
                        g: float = 1.0) -> tuple[float, np.ndarray]:
-    """(:func:`depth_loss`, :func:`depth_loss_vjp`) from one pass over the residuals (the
-    objective's hot path; the same numbers as the two calls, tested)."""
+    """(:func:`depth_loss`, its gradient w.r.t. ``view_z`` [L, N]) from one pass over the
+    residuals (the objective's hot path)."""
     L, N = view_z.shape
     d = view_z.mean(axis=1, keepdims=True) - view_z
     d -= reference_delta
     value = float(weight * np.abs(d).mean())
-    s = np.sign(d)
-    s[np.abs(d) <= DEPTH_KINK_TOL] = 0.0  # as depth_loss_vjp: the kink's subgradient
+    # Subgradient 0 within DEPTH_KINK_TOL of the kink, not only at exactly 0: at p_init every
+    # vertex sits on it, and whether d comes out as 0 or +-1e-17 depends on how a BLAS kernel
+    # happened to round (frame count, dense or sparse skinning), which sent otherwise identical
+    # fits down different paths (tests/test_fit_rigs.py, the cm/m check).
+    s = _sign(d)
+    s[np.abs(d) <= DEPTH_KINK_TOL] = 0.0
     s *= g * weight / (L * N)
+    # delta_n = mean(z) - z_n: d/dz_m = 1/N - [n == m]
     return value, s.sum(axis=1, keepdims=True) / N - s
 
 

@@ -374,8 +374,7 @@ class CorrespondenceObjective:
             v, f = model.rest_vertices, model.faces
             n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
             self._normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-        self.camera = camera
-        self.matches = matches
+        self.camera = camera  # the first view's (regularisers' depth axis)
         self.weights = weights or LossWeights()
         self.match_weight = float(match_weight)
         self.robust = robust
@@ -388,6 +387,11 @@ class CorrespondenceObjective:
             if m.uv.shape[0] != self.n_frames:
                 raise ValueError(f"every view needs matches for {self.n_frames} frames, got {m.uv.shape[0]}")
         self._pairs = [(None, None)] * len(self.views)  # per view: (window frames, its weight > 0 matches)
+
+    @property
+    def matches(self):
+        """The first view's :class:`~md_classic.correspond.Matches`."""
+        return self.views[0][1]
 
     def _window_matches(self, frames, view: int = 0):
         """(frame index within the window [m], vertex [m], target uv [m, 2], weight [m]) of a
