@@ -242,6 +242,25 @@ def run_md(case, objective, rgb=None, **kw):
     return m
 
 
+def perfect_tracks(case, supersample: int = 4) -> dict:
+    """The tracks a perfect point tracker would give (``fit(tracks=...)``): every vertex's true
+    projection in every frame, weight 1 where the camera sees it (a vertex of a face that some
+    ray hits first, cast at ``supersample`` x the feature resolution), 0 where it is hidden."""
+    from md_classic.camera import project
+    from md_classic.raycast import cast_face_ids
+
+    cam, F = case["camera"], np.asarray(case["faces"], np.int64)
+    L, A, h, w = case["features"].shape
+    cast_cam = cam.scaled((supersample * h, supersample * w))
+    gt = case["gt_vertices"]
+    uv = np.stack([project(v, cam)[0] for v in gt])
+    weight = np.zeros(gt.shape[:2])
+    for l, v in enumerate(gt):
+        ids = cast_face_ids(v, F, cast_cam, "embreex")
+        weight[l, np.unique(F[ids[ids >= 0]])] = 1.0
+    return {"vertices": np.arange(gt.shape[1]), "uv": uv, "weight": weight}
+
+
 def run_torch(case, iters, threads=None):
     from md_classic.reference.compare import run_published
 
@@ -252,7 +271,7 @@ def run_torch(case, iters, threads=None):
 TABLE_ROWS = (("torch_published", "published optimiser (torch)"), ("md_reference", "reference objective"),
               ("rgb_mse", "RGB (MSE)"), ("md_per_face", "correspondence, per-face NJF"),
               ("md_default", "default (correspondence)"), ("md_match_pca", "default, PCA matching"),
-              ("md_two_views", "default, two views"))
+              ("md_two_views", "default, two views"), ("md_perfect_tracks", "perfect 2-D tracks (bound)"))
 
 
 def markdown_table(results) -> str:
@@ -305,6 +324,9 @@ def main(argv=None):
     ap.add_argument("--views", action="store_true",
                     help="also fit with a second camera 90 degrees further around (row md_two_views; "
                          "CesiumMan, the rigs and the tube)")
+    ap.add_argument("--perfect-tracks", action="store_true",
+                    help="also fit the default objective to perfect 2-D tracks (true projections of every vertex "
+                         "the camera sees; row md_perfect_tracks): what any single-view matching can reach")
     ap.add_argument("--quick", action="store_true",
                     help="smaller cases (8 frames, 44x80 features, 32 channels): a smoke run, not the README's numbers")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/pose_fitting.json, "
@@ -353,6 +375,8 @@ def main(argv=None):
                 rows["md_default"] = rows["md_correspondence"]  # the default objective
             if args.match_channels:
                 rows["md_match_pca"] = run_md(case, "correspondence", match_channels=args.match_channels)
+            if args.perfect_tracks:
+                rows["md_perfect_tracks"] = run_md(case, "correspondence", tracks=perfect_tracks(case))
             if args.views and case.get("views"):
                 rows["md_two_views"] = run_md(case, "correspondence", views=case["views"])
             key = "MPJPE" if case["gt_joints"] is not None else "PVE"

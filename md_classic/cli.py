@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a further view of the same motion (its camera JSON and feature video; "
                         "repeatable; correspondence objective): pins down motion along the first "
                         "camera's axis")
+    f.add_argument("--tracks", default=None, metavar="TRACKS.npz",
+                   help="2-D point tracks of mesh vertices (vertices [n], uv [L, n, 2] in video pixels, "
+                        "optional weight [L, n]; e.g. from a point tracker) used instead of matching the features")
     f.add_argument("--out", required=True, help="output directory (replaced atomically)")
     f.add_argument("--reference-frame", type=int, default=0, help="frame the mesh's pose matches (default 0)")
     f.add_argument("--image-size", default=None,
@@ -120,7 +123,7 @@ def _run_fit(args) -> int:
                  backend=args.backend, progress=not args.quiet, njf_handles=args.njf_handles,
                  match_channels=args.match_channels, match_search=args.match_search,
                  fit_vertices=None if args.fit_vertices == 0 else args.fit_vertices,
-                 views=[tuple(v) for v in args.view or []])
+                 views=[tuple(v) for v in args.view or []], tracks=args.tracks)
     result.save(args.out, fps=args.fps, preview=not args.no_preview)
     print(f"md-classic: {len(result.vertices)} frames, loss {result.loss:.5f} "
           f"(render {result.terms.get('render', float('nan')):.5f}), mean fit error "

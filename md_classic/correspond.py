@@ -35,8 +35,8 @@ class Matches:
     vertices: [n] indices of the matched (reference-visible) vertices;
     uv: [L, n, 2] matched positions in feature-pixel coordinates (u right, v down, centres +0.5);
     weight: [L, n] confidence (cos^4), zero for rejected matches (failed check);
-    cos: [L, n] cosine of the vertex feature and the target at the match;
-    fb_error: [L, n] forward-backward distance in feature pixels;
+    cos: [L, n] cosine of the vertex feature and the target at the match (NaN: supplied tracks);
+    fb_error: [L, n] forward-backward distance in feature pixels (NaN: supplied tracks);
     reference_uv: [n, 2] the vertices' projections in the reference frame.
     """
 
@@ -62,9 +62,11 @@ class Matches:
         out = []
         for l in range(self.uv.shape[0]):
             keep = self.weight[l] > 0
+            cos, fb = self.cos[l][keep], self.fb_error[l][keep]
+            measured = keep.any() and np.isfinite(cos).all()  # supplied tracks carry neither (NaN)
             out.append({"frame": l, "inlier_share": float(keep.mean()) if keep.size else 0.0,
-                        "median_cos": float(np.median(self.cos[l][keep])) if keep.any() else float("nan"),
-                        "median_fb_px": float(np.median(self.fb_error[l][keep])) if keep.any() else float("nan")})
+                        "median_cos": float(np.median(cos)) if measured else None,
+                        "median_fb_px": float(np.median(fb)) if measured else None})
         return out
 
 
@@ -209,6 +211,30 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     weight = np.where(fb <= fb_threshold, np.clip(cos, 0.0, 1.0) ** 4, 0.0)
     weight[reference_frame] = 0.0  # the reference frame is pinned; its matches carry no information
     return Matches(idx, uv, weight, cos, fb, uv_ref)
+
+
+def matches_from_tracks(tracks, fitted_index: np.ndarray, video_size: tuple[int, int], camera: Camera,
+                        rest_vertices: np.ndarray, reference_frame: int) -> Matches:
+    """User-supplied 2-D tracks (:class:`~md_classic.io.tracks.Tracks`, video pixels, input-mesh
+    vertex indices) as :class:`Matches` of the fitted model.
+
+    fitted_index: [N_in] the fitted vertex of each input vertex, -1 where preprocessing dropped
+    it (its tracks are dropped); video_size: (H, W) of the tracks' pixels; camera: the camera at
+    feature resolution (fitting frame); rest_vertices: [N, 3] the fitted mesh in the reference
+    pose. Positions are rescaled to feature pixels (the image corner stays at 0, so pixel
+    centres map to pixel centres); cos and fb_error are NaN (not measured); the reference frame
+    gets weight 0 as matched frames do (it is pinned).
+    """
+    H, W = video_size
+    h, w = camera.image_size
+    rows = np.asarray(fitted_index, np.int64)[tracks.vertices]
+    keep = np.flatnonzero(rows >= 0)
+    uv = tracks.uv[:, keep] * np.array([w / W, h / H])
+    weight = tracks.weight[:, keep].copy()
+    weight[reference_frame] = 0.0
+    L, n = weight.shape
+    uv_ref, _ = project(np.asarray(rest_vertices, np.float64)[rows[keep]], camera)
+    return Matches(rows[keep], uv, weight, np.full((L, n), np.nan), np.full((L, n), np.nan), uv_ref)
 
 
 REFINE_STEPS = 8  # sub-pixel positions per pixel searched by the bilinear refinement

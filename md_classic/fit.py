@@ -19,7 +19,8 @@ from .basis import cosine_basis, default_n_basis
 from .camera import Camera, load_camera
 from .errors import InputError
 from .losses import LossWeights
-from .correspond import UnitFrames, match_vertices
+from .correspond import UnitFrames, match_vertices, matches_from_tracks
+from .io.tracks import load_tracks
 from .objective import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
 from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
 from .quality import frame_quality
@@ -227,6 +228,9 @@ class FitProblem:
     normalization: dict
     timings: dict
     normalise: bool = False  # the camera is a params.json one (it looks at the normalised mesh)
+    # [N_in] the fitted vertex of each input-mesh vertex, -1 if preprocessing dropped it; None
+    # after decimation (fitted vertices are then new points)
+    fitted_index: np.ndarray | None = None
 
 
 def _reproject_view(model, feats, reference_frame, cam_video, backend, camera_name, render_loss="cosine"):
@@ -312,8 +316,34 @@ def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame
                                  render_loss=render_loss)
     timings["reprojection"] = time.perf_counter() - t
 
+    n_fitted = len(anim.rest_vertices)
+    if model != "njf":  # rigs pose the file's vertices as they are
+        fitted_index = np.arange(n_fitted)
+    elif built.kept_vertex_index is None:
+        fitted_index = None
+    else:
+        fitted_index = np.full(len(V_in), -1, np.int64)
+        fitted_index[built.kept_vertex_index] = np.arange(n_fitted)
     return FitProblem(built, ref_obj, reference, cam_feat, feats, reference_frame, normalization, timings,
-                      normalise=bool(normalise))
+                      normalise=bool(normalise), fitted_index=fitted_index)
+
+
+def tracks_matches(prob: FitProblem, tracks, tracks_name=None):
+    """The :class:`~md_classic.correspond.Matches` of user-supplied 2-D tracks (a .npz path or a
+    mapping, :mod:`md_classic.io.tracks`) for the problem's fitted model; an input error naming
+    the file when the tracks do not fit the mesh or video, or when the mesh was decimated (its
+    vertices are then new points that no track can name)."""
+    name = tracks_name if tracks_name is not None else (
+        os.fspath(tracks) if isinstance(tracks, (str, os.PathLike)) else None)
+    if prob.fitted_index is None:
+        raise InputError(name, "tracks name input-mesh vertices, but the mesh was decimated for fitting "
+                               "(raise max_vertices / --max-vertices above its vertex count)")
+    tr = load_tracks(tracks, prob.features.shape[0], len(prob.fitted_index))
+    matches = matches_from_tracks(tr, prob.fitted_index, prob.built.camera.image_size, prob.camera,
+                                  prob.built.model.rest_vertices, prob.reference_frame)
+    if not (matches.weight > 0).any():
+        raise InputError(name, "no track point outside the reference frame names a vertex the fit keeps")
+    return matches
 
 
 def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
@@ -325,7 +355,7 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         objective: str | None = None, render_loss: str = "cosine",
         njf_handles: int | None = None, match_channels: int | None = None,
         match_search: str = "candidates", fit_vertices: int | None = None,
-        acceleration_weight: float | None = None, views=None) -> FitResult:
+        acceleration_weight: float | None = None, views=None, tracks=None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -366,6 +396,11 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     pins down motion along the first camera's axis. The exact reference objective, the fit
     error and the quality signal stay those of the first view; the report adds each view's
     match statistics.
+    tracks: 2-D point tracks of mesh vertices in the first view (a .npz path or a mapping with
+    ``vertices`` [n], ``uv`` [L, n, 2] in video pixels, optional ``weight`` [L, n];
+    :mod:`md_classic.io.tracks`), e.g. from a point tracker run on the RGB video: the
+    correspondence fit uses them instead of matching the features (which still give the exact
+    reference objective and the render cosine). Correspondence objectives only.
     """
     t_start = time.perf_counter()
     timings = {}
@@ -389,6 +424,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     views = list(views or [])
     if any(not isinstance(v, (tuple, list)) or len(v) != 2 for v in views):
         raise InputError(None, "views must be a list of (camera, features) pairs")
+    if tracks is not None and not objective.startswith("correspondence"):
+        raise InputError(None, f"tracks are fitted by the correspondence objectives only, not {objective!r}")
     if views and objective != "correspondence":
         raise InputError(None, f"several views are fitted by the correspondence objective only, not {objective!r}")
     prob = setup_problem(mesh, camera, features, model=model, reference_frame=reference_frame,
@@ -405,8 +442,14 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     extra = {}
     t = time.perf_counter()
     # Matches serve the correspondence fit and, for every fit, the quality signal.
-    matches = match_vertices(V_fit, reference.visible_vertices, cam_feat, UnitFrames(feats, ref_obj.pixel_norms),
-                             reference_frame, channels=match_channels, search=match_search)
+    if tracks is not None:  # the user's correspondences replace the feature matching
+        matches = tracks_matches(prob, tracks)
+        extra["tracks"] = {"points": int(len(matches.vertices)),
+                           "used_share": float((matches.weight > 0).mean())}
+    else:
+        matches = match_vertices(V_fit, reference.visible_vertices, cam_feat,
+                                 UnitFrames(feats, ref_obj.pixel_norms), reference_frame,
+                                 channels=match_channels, search=match_search)
     extra_views = [setup_view(prob, c, f, image_size=image_size, backend=backend, match_channels=match_channels,
                               match_search=match_search) for c, f in views]
     timings["matching"] = time.perf_counter() - t
