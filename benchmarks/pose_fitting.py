@@ -246,13 +246,18 @@ def perfect_tracks(case, supersample: int = 4) -> dict:
     """The tracks a perfect point tracker would give (``fit(tracks=...)``): every vertex's true
     projection in every frame, weight 1 where the camera sees it (a vertex of a face that some
     ray hits first, cast at ``supersample`` x the feature resolution), 0 where it is hidden."""
-    from md_classic.camera import project
+    from md_classic.camera import load_camera, project
+    from md_classic.io.mesh import normalize_like_reference
     from md_classic.raycast import cast_face_ids
 
     cam, F = case["camera"], np.asarray(case["faces"], np.int64)
+    gt = case["gt_vertices"]
+    if not isinstance(cam, Camera):  # a params.json camera looks at the normalised mesh
+        cam, _ = load_camera(cam, image_size=case["image_size"])
+        _, scale, offset = normalize_like_reference(gt[0])
+        gt = scale * gt + offset
     L, A, h, w = case["features"].shape
     cast_cam = cam.scaled((supersample * h, supersample * w))
-    gt = case["gt_vertices"]
     uv = np.stack([project(v, cam)[0] for v in gt])
     weight = np.zeros(gt.shape[:2])
     for l, v in enumerate(gt):
