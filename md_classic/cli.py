@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--match-channels", type=int, default=None,
                    help="match in the top N principal directions of the reference features "
                         "(faster at high channel counts; off by default, see README)")
+    f.add_argument("--match-smoothing", type=float, default=None, metavar="SIGMA",
+                   help="coarse matching scale: a Gaussian of SIGMA feature pixels (default 0.7; 0 = off); "
+                        "fine matches are kept where the coarse ones confirm them")
     f.add_argument("--match-search", choices=["candidates", "exact"], default="candidates",
                    help="matching search: exact scores over approximate candidates (default) or "
                         "every pixel at full channels (slower, same matches up to near-ties)")
@@ -122,6 +125,7 @@ def _run_fit(args) -> int:
                  n_basis=args.basis, options=opts, max_vertices=args.max_vertices,
                  backend=args.backend, progress=not args.quiet, njf_handles=args.njf_handles,
                  match_channels=args.match_channels, match_search=args.match_search,
+                 match_smoothing=args.match_smoothing,
                  fit_vertices=None if args.fit_vertices == 0 else args.fit_vertices,
                  views=[tuple(v) for v in args.view or []], tracks=args.tracks)
     result.save(args.out, fps=args.fps, preview=not args.no_preview)

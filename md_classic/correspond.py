@@ -407,6 +407,91 @@ def _frame_reader(unit_frames):
     return lambda l: GivenUnitFrame(unit_frames(l))
 
 
+# ------------------------------------------------------------------ two-scale matching
+
+COARSE_SIGMA = 0.7  # feature pixels: the coarse scale's Gaussian (benchmarks/pose_fitting.py, README)
+COARSE_AGREE_PX = 2.0  # a fine match within this of the coarse one is kept
+COARSE_WEIGHT = 0.5  # confidence factor of a coarse match used in place of a fine one
+COARSE_CHANNELS = 32  # above this many channels the coarse scale works in the top principal directions
+
+
+def smooth_unit_features(T: np.ndarray, size: tuple[int, int], sigma: float) -> np.ndarray:
+    """[h*w, k] unit features T (any memory layout) blurred over the image by a Gaussian of
+    ``sigma`` pixels (edges repeated, 3 sigma support) and renormalised to unit length."""
+    import scipy.ndimage as ndi
+
+    h, w = size
+    X = np.ascontiguousarray(np.asarray(T, np.float32).T).reshape(-1, h, w)  # [k, h, w] planes
+    X = ndi.gaussian_filter1d(X, sigma, axis=1, mode="nearest", truncate=3.0)
+    X = ndi.gaussian_filter1d(X, sigma, axis=2, mode="nearest", truncate=3.0)
+    X = X.reshape(len(X), -1)
+    return (X / np.maximum(np.linalg.norm(X, axis=0), np.float32(EPS))).T
+
+
+class SmoothedFrames:
+    """Frame reader (as :class:`UnitFrames`) of spatially smoothed unit features: each frame's
+    unit features, projected on ``basis`` [A, k] if given (cheap at high channel counts), blurred
+    by :func:`smooth_unit_features`."""
+
+    def __init__(self, unit_frames, size: tuple[int, int], sigma: float, basis: np.ndarray | None = None):
+        self._frame = _frame_reader(unit_frames)
+        self.n_frames = _n_frames(unit_frames)
+        self.size, self.sigma, self.basis = size, float(sigma), basis
+
+    def frame(self, l: int) -> GivenUnitFrame:
+        fr = self._frame(l)
+        T = fr.unit() if self.basis is None else fr.project(self.basis)
+        return GivenUnitFrame(smooth_unit_features(T, self.size, self.sigma))
+
+
+def fuse_matches(fine: Matches, coarse: Matches, agree_px: float = COARSE_AGREE_PX,
+                 coarse_weight: float = COARSE_WEIGHT) -> Matches:
+    """One match per vertex and frame from two scales of the same vertices: the fine match where
+    it passed its check and lies within ``agree_px`` of the coarse one (precise and confirmed),
+    else the coarse match, its weight scaled by ``coarse_weight``, where that passed; else none."""
+    if not np.array_equal(fine.vertices, coarse.vertices):
+        raise ValueError("fuse_matches needs matches of the same vertices")
+    d = np.linalg.norm(fine.uv - coarse.uv, axis=-1)
+    use_fine = (fine.weight > 0) & (d <= agree_px)
+    use_coarse = ~use_fine & (coarse.weight > 0)
+    uv = np.where(use_fine[..., None], fine.uv, coarse.uv)
+    weight = np.where(use_fine, fine.weight, np.where(use_coarse, coarse_weight * coarse.weight, 0.0))
+    pick = lambda a, b: np.where(use_fine, a, b)  # noqa: E731
+    return Matches(fine.vertices, uv, weight, pick(fine.cos, coarse.cos), pick(fine.fb_error, coarse.fb_error),
+                   fine.reference_uv)
+
+
+def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, unit_frames,
+                     reference_frame: int, *, sigma: float = COARSE_SIGMA, agree_px: float = COARSE_AGREE_PX,
+                     coarse_weight: float = COARSE_WEIGHT, **match_kw) -> Matches:
+    """:func:`match_vertices` on the features as given (fine) and on the features smoothed over
+    the image by a Gaussian of ``sigma`` feature pixels (coarse), fused by :func:`fuse_matches`.
+
+    Smoothing averages away per-pixel noise in the features (on the benchmark at noise 0.1 the
+    median match error drops from 1.7 to 1.0 pixels and twice as many matches pass the check)
+    but blurs thin parts and edges; the fine match is kept wherever the coarse one confirms it.
+    Above ``COARSE_CHANNELS`` channels the coarse scale matches in the reference frame's top
+    ``COARSE_CHANNELS`` principal directions. ``sigma`` <= 0 gives the fine matches alone.
+    """
+    fine = match_vertices(vertices, visible, camera, unit_frames, reference_frame, **match_kw)
+    if not sigma or sigma <= 0:
+        return fine
+    h, w = camera.image_size
+    basis = None
+    ref_frame = _frame_reader(unit_frames)(reference_frame)
+    A = ref_frame.rows(np.arange(1)).shape[1]
+    if A > COARSE_CHANNELS:
+        idx = np.flatnonzero(visible)
+        uv, _ = project(np.asarray(vertices, np.float64)[idx], camera)
+        px = np.clip(np.floor(uv).astype(np.int64), 0, [w - 1, h - 1])
+        pixels = np.unique(px[:, 1] * w + px[:, 0])
+        basis = principal_directions(ref_frame.rows(pixels), COARSE_CHANNELS)
+    coarse_kw = {k: v for k, v in match_kw.items() if k != "channels"}
+    coarse = match_vertices(vertices, visible, camera, SmoothedFrames(unit_frames, (h, w), sigma, basis),
+                            reference_frame, **coarse_kw)
+    return fuse_matches(fine, coarse, agree_px, coarse_weight)
+
+
 # ------------------------------------------------------------------ robust reprojection loss
 
 def huber(e2: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

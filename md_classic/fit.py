@@ -19,7 +19,7 @@ from .basis import cosine_basis, default_n_basis
 from .camera import Camera, load_camera
 from .errors import InputError
 from .losses import LossWeights
-from .correspond import UnitFrames, match_vertices, matches_from_tracks
+from .correspond import COARSE_SIGMA, UnitFrames, match_two_scales, matches_from_tracks
 from .io.tracks import load_tracks
 from .objective import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
 from .optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
@@ -263,7 +263,8 @@ class ExtraView:
 
 
 def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: str = "embreex",
-               match_channels=None, match_search: str = "candidates") -> ExtraView:
+               match_channels=None, match_search: str = "candidates",
+               match_smoothing: float = COARSE_SIGMA) -> ExtraView:
     """Load and check a further view (camera, features) of the problem's motion, reproject its
     reference frame and match the vertices it sees into its frames."""
     _, _, _, cam_video, normalise, camera_name, feats, features_name = \
@@ -279,8 +280,8 @@ def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: 
     cam_video = fitting_frame_camera(cam_video, normalise, built.scale, built.offset)
     reference = _reproject_view(built.model, feats, ref_frame, cam_video, backend, camera_name)
     cam_feat = cam_video.scaled((h, w))
-    matches = match_vertices(built.model.rest_vertices, reference.visible_vertices, cam_feat, UnitFrames(feats),
-                             ref_frame, channels=match_channels, search=match_search)
+    matches = match_two_scales(built.model.rest_vertices, reference.visible_vertices, cam_feat, UnitFrames(feats),
+                               ref_frame, sigma=match_smoothing, channels=match_channels, search=match_search)
     return ExtraView(cam_feat, reference, matches, camera_name, features_name)
 
 
@@ -355,7 +356,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         objective: str | None = None, render_loss: str = "cosine",
         njf_handles: int | None = None, match_channels: int | None = None,
         match_search: str = "candidates", fit_vertices: int | None = None,
-        acceleration_weight: float | None = None, views=None, tracks=None) -> FitResult:
+        acceleration_weight: float | None = None, views=None, tracks=None,
+        match_smoothing: float | None = None) -> FitResult:
     """Fit an animation of ``mesh`` to a feature video.
 
     mesh: a mesh file path or ``(vertices [N, 3], faces [M, 3])``;
@@ -384,6 +386,10 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     fit_vertices: correspondence objectives: evaluate the match and depth terms on at most this
     many vertices, spread over the surface by farthest-point sampling (default None: all; a
     subset costs accuracy, README). The result poses the whole mesh either way.
+    match_smoothing: the coarse matching scale, a Gaussian of this many feature pixels
+    (default ``COARSE_SIGMA``; 0 = match the features as given only): vertices are matched in the
+    features and in the smoothed features, and a fine match is kept where the coarse one
+    confirms it (:func:`~md_classic.correspond.match_two_scales`).
     match_search: ``"candidates"`` (default: exact scores over the target pixels an approximate
     search keeps, see :func:`~md_classic.correspond.match_vertices`) or ``"exact"`` (every
     pixel at full channels; the same matches up to rare near-ties, slower).
@@ -419,6 +425,10 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         raise InputError(None, f"fit_vertices must be >= 1 (or None for all vertices), got {fit_vertices}")
     if match_search not in ("candidates", "exact"):
         raise InputError(None, f"match_search must be 'candidates' or 'exact', got {match_search!r}")
+    if match_smoothing is None:
+        match_smoothing = COARSE_SIGMA
+    if not np.isfinite(match_smoothing) or match_smoothing < 0:
+        raise InputError(None, f"match_smoothing must be >= 0 feature pixels (0 = off), got {match_smoothing}")
     if match_channels is not None and int(match_channels) < 1:
         raise InputError(None, f"match_channels must be >= 1 (or None for the exact search), got {match_channels}")
     views = list(views or [])
@@ -447,12 +457,14 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
         extra["tracks"] = {"points": int(len(matches.vertices)),
                            "used_share": float((matches.weight > 0).mean())}
     else:
-        matches = match_vertices(V_fit, reference.visible_vertices, cam_feat,
-                                 UnitFrames(feats, ref_obj.pixel_norms), reference_frame,
-                                 channels=match_channels, search=match_search)
+        matches = match_two_scales(V_fit, reference.visible_vertices, cam_feat,
+                                   UnitFrames(feats, ref_obj.pixel_norms), reference_frame,
+                                   sigma=match_smoothing, channels=match_channels, search=match_search)
     extra_views = [setup_view(prob, c, f, image_size=image_size, backend=backend, match_channels=match_channels,
-                              match_search=match_search) for c, f in views]
+                              match_search=match_search, match_smoothing=match_smoothing) for c, f in views]
     timings["matching"] = time.perf_counter() - t
+    if tracks is None:
+        extra["match_smoothing"] = float(match_smoothing)
     if extra_views:
         extra["views"] = 1 + len(extra_views)
         extra["view_match_stats"] = [v.matches.stats() for v in extra_views]

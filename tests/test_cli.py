@@ -270,3 +270,14 @@ def test_fit_vertices_and_match_search_options(inputs, tmp_path, capsys):
     r = np.load(tmp_path / "s" / "result.npz")
     assert r["vertices"].shape[1] == len(case.vertices)
     _assert_rejected(base + ["--fit-vertices", "-3"], tmp_path / "bad", capsys, "fit_vertices must be >= 1")
+
+
+def test_match_smoothing_option(inputs, tmp_path, capsys):
+    """--match-smoothing SIGMA sets the coarse matching scale (reported; 0 = fine matches only);
+    a negative value is an input error."""
+    case, p = inputs
+    base = _fit_command(p)
+    for sigma in ("0", "1.0"):
+        assert run(base + ["--out", tmp_path / sigma, "--match-smoothing", sigma]) == 0
+        assert json.loads((tmp_path / sigma / "report.json").read_text())["match_smoothing"] == float(sigma)
+    _assert_rejected(base + ["--match-smoothing", "-1"], tmp_path / "bad", capsys, "match_smoothing must be >= 0")

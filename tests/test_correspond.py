@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 
 from md_classic.camera import project
-from md_classic.correspond import (UnitFrames, geman_mcclure, huber, l2, match_vertices,
-                                   reprojection_loss, reprojection_loss_vjp)
+from md_classic.correspond import (Matches, SmoothedFrames, UnitFrames, fuse_matches, geman_mcclure, huber, l2,
+                                   match_two_scales, match_vertices, reprojection_loss, reprojection_loss_vjp,
+                                   smooth_unit_features)
 from md_classic.reproject import reproject_reference
 from md_classic.objective import unit_features
 from md_classic.synthetic import make_case
@@ -228,3 +229,75 @@ def test_bilinear_refinement_is_closer_than_the_soft_argmax(case):
     assert err["bilinear"] < 0.9 * err["softargmax"], err
     with pytest.raises(ValueError, match="refine"):
         match_vertices(case.vertices, vis, cam, frames, 0, refine="quadratic")
+
+
+def _median_error(case, m):
+    e = []
+    for l in range(1, m.uv.shape[0]):
+        kept = m.weight[l] > 0
+        true_uv, _ = project(case.gt_frames[l][m.vertices], case.camera.scaled(case.features.shape[2:]))
+        e.append(np.linalg.norm(m.uv[l] - true_uv, axis=1)[kept])
+    return float(np.median(np.concatenate(e))), float(np.mean(m.weight[1:] > 0))
+
+
+def test_smoothing_is_a_renormalised_gaussian_blur():
+    import scipy.ndimage as ndi
+
+    rng = np.random.default_rng(0)
+    h, w, A = 9, 13, 5
+    X = rng.standard_normal((A, h, w)).astype(np.float32)
+    T = unit_features(X)  # [h*w, A]
+    got = smooth_unit_features(T, (h, w), 0.7)
+    want = ndi.gaussian_filter(T.reshape(h, w, A).astype(np.float64), (0.7, 0.7, 0), mode="nearest", truncate=3.0)
+    want = want.reshape(-1, A)
+    want /= np.linalg.norm(want, axis=1, keepdims=True)
+    assert got.shape == (h * w, A) and np.abs(got - want).max() < 1e-5
+    const = np.tile(T[:1], (h * w, 1))  # a constant field is left as it is
+    assert np.abs(smooth_unit_features(const, (h, w), 1.0) - const).max() < 1e-6
+    frames = SmoothedFrames(UnitFrames(X[None]), (h, w), 0.7)
+    assert frames.n_frames == 1 and np.abs(frames.frame(0).unit() - got).max() < 1e-6
+
+
+def test_fusion_keeps_confirmed_fine_matches_and_falls_back_to_coarse_ones():
+    L, n = 2, 4
+    base = dict(vertices=np.arange(n), cos=np.ones((L, n)), fb_error=np.zeros((L, n)),
+                reference_uv=np.zeros((n, 2)))
+    fine_uv = np.zeros((L, n, 2))
+    coarse_uv = fine_uv.copy()
+    coarse_uv[1, 1] = [3.0, 0.0]  # disagrees by 3 px
+    fine_w = np.array([[0, 0, 0, 0], [0.8, 0.8, 0.0, 0.0]])
+    coarse_w = np.array([[0, 0, 0, 0], [0.6, 0.6, 0.6, 0.0]])
+    fine = Matches(uv=fine_uv, weight=fine_w, **base)
+    coarse = Matches(uv=coarse_uv, weight=coarse_w, **base)
+    m = fuse_matches(fine, coarse, agree_px=2.0, coarse_weight=0.5)
+    assert np.allclose(m.weight[1], [0.8, 0.3, 0.3, 0.0])  # fine, coarse (disagreement), coarse, none
+    assert np.allclose(m.uv[1, 1], [3.0, 0.0]) and np.allclose(m.uv[1, 0], 0.0)
+    with pytest.raises(ValueError, match="same vertices"):
+        fuse_matches(fine, Matches(**{**base, "vertices": np.arange(1, n + 1)}, uv=coarse_uv, weight=coarse_w))
+
+
+def test_two_scales_beat_one_on_noisy_features():
+    noisy = make_case(n_frames=5, feature_size=(44, 80), n_channels=32, noise=0.15, amplitude=1.2)
+    vis, cam, frames = _setup(noisy)
+    one = match_vertices(noisy.vertices, vis, cam, frames, 0)
+    two = match_two_scales(noisy.vertices, vis, cam, frames, 0)
+    (e1, kept1), (e2, kept2) = _median_error(noisy, one), _median_error(noisy, two)
+    assert e2 < 0.85 * e1 and kept2 > kept1, (e1, e2, kept1, kept2)
+    off = match_two_scales(noisy.vertices, vis, cam, frames, 0, sigma=0.0)
+    assert np.array_equal(off.uv, one.uv) and np.array_equal(off.weight, one.weight)
+
+
+def test_two_scales_at_many_channels_match_in_principal_directions(case):
+    from md_classic import correspond
+
+    vis, cam, frames = _setup(case)
+    full = match_two_scales(case.vertices, vis, cam, frames, 0)
+    old = correspond.COARSE_CHANNELS
+    try:
+        correspond.COARSE_CHANNELS = 8  # the 32-channel case takes the projected path
+        proj = match_two_scales(case.vertices, vis, cam, frames, 0)
+    finally:
+        correspond.COARSE_CHANNELS = old
+    e_full, _ = _median_error(case, full)
+    e_proj, kept = _median_error(case, proj)
+    assert kept > 0.5 and e_proj < max(1.5 * e_full, 0.3), (e_full, e_proj)
