@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(faster at high channel counts; off by default, see README)")
     f.add_argument("--match-smoothing", type=float, default=None, metavar="SIGMA",
                    help="coarse matching scale: a Gaussian of SIGMA feature pixels (default 0.7; 0 = off); "
-                        "fine matches are kept where the coarse ones confirm them")
+                        "coarse matches fill in where the fine ones fail their check")
     f.add_argument("--match-search", choices=["candidates", "exact"], default="candidates",
                    help="matching search: exact scores over approximate candidates (default) or "
                         "every pixel at full channels (slower, same matches up to near-ties)")

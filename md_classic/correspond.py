@@ -410,8 +410,7 @@ def _frame_reader(unit_frames):
 # ------------------------------------------------------------------ two-scale matching
 
 COARSE_SIGMA = 0.7  # feature pixels: the coarse scale's Gaussian (benchmarks/pose_fitting.py, README)
-COARSE_AGREE_PX = 2.0  # a fine match within this of the coarse one is kept
-COARSE_WEIGHT = 0.5  # confidence factor of a coarse match used in place of a fine one
+COARSE_WEIGHT = 0.5  # confidence factor of a coarse match used where the fine one failed
 COARSE_CHANNELS = 32  # above this many channels the coarse scale works in the top principal directions
 
 
@@ -444,15 +443,14 @@ class SmoothedFrames:
         return GivenUnitFrame(smooth_unit_features(T, self.size, self.sigma))
 
 
-def fuse_matches(fine: Matches, coarse: Matches, agree_px: float = COARSE_AGREE_PX,
-                 coarse_weight: float = COARSE_WEIGHT) -> Matches:
+def fuse_matches(fine: Matches, coarse: Matches, coarse_weight: float = COARSE_WEIGHT) -> Matches:
     """One match per vertex and frame from two scales of the same vertices: the fine match where
-    it passed its check and lies within ``agree_px`` of the coarse one (precise and confirmed),
-    else the coarse match, its weight scaled by ``coarse_weight``, where that passed; else none."""
+    it passed its check, else the coarse match, its weight scaled by ``coarse_weight``, where that
+    passed; else none. (Replacing fine matches that disagree with the coarse one as well helped
+    at 88x160 features but hurt at 44x80, where the coarse scale blurs thin parts away; README.)"""
     if not np.array_equal(fine.vertices, coarse.vertices):
         raise ValueError("fuse_matches needs matches of the same vertices")
-    d = np.linalg.norm(fine.uv - coarse.uv, axis=-1)
-    use_fine = (fine.weight > 0) & (d <= agree_px)
+    use_fine = fine.weight > 0
     use_coarse = ~use_fine & (coarse.weight > 0)
     uv = np.where(use_fine[..., None], fine.uv, coarse.uv)
     weight = np.where(use_fine, fine.weight, np.where(use_coarse, coarse_weight * coarse.weight, 0.0))
@@ -462,14 +460,14 @@ def fuse_matches(fine: Matches, coarse: Matches, agree_px: float = COARSE_AGREE_
 
 
 def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, unit_frames,
-                     reference_frame: int, *, sigma: float = COARSE_SIGMA, agree_px: float = COARSE_AGREE_PX,
+                     reference_frame: int, *, sigma: float = COARSE_SIGMA,
                      coarse_weight: float = COARSE_WEIGHT, **match_kw) -> Matches:
     """:func:`match_vertices` on the features as given (fine) and on the features smoothed over
     the image by a Gaussian of ``sigma`` feature pixels (coarse), fused by :func:`fuse_matches`.
 
-    Smoothing averages away per-pixel noise in the features (on the benchmark at noise 0.1 the
-    median match error drops from 1.7 to 1.0 pixels and twice as many matches pass the check)
-    but blurs thin parts and edges; the fine match is kept wherever the coarse one confirms it.
+    Smoothing averages away per-pixel noise in the features, so many matches that fail the
+    check at the fine scale pass at the coarse one (README: humanoid wave, noise 0.1), but it
+    blurs thin parts and edges, so coarse matches only fill in where the fine ones failed.
     Above ``COARSE_CHANNELS`` channels the coarse scale matches in the reference frame's top
     ``COARSE_CHANNELS`` principal directions. ``sigma`` <= 0 gives the fine matches alone.
     """
@@ -489,7 +487,7 @@ def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, 
     coarse_kw = {k: v for k, v in match_kw.items() if k != "channels"}
     coarse = match_vertices(vertices, visible, camera, SmoothedFrames(unit_frames, (h, w), sigma, basis),
                             reference_frame, **coarse_kw)
-    return fuse_matches(fine, coarse, agree_px, coarse_weight)
+    return fuse_matches(fine, coarse, coarse_weight)
 
 
 # ------------------------------------------------------------------ robust reprojection loss

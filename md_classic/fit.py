@@ -388,8 +388,8 @@ def fit(mesh, camera, features, *, model: str = "njf", reference_frame: int = 0,
     subset costs accuracy, README). The result poses the whole mesh either way.
     match_smoothing: the coarse matching scale, a Gaussian of this many feature pixels
     (default ``COARSE_SIGMA``; 0 = match the features as given only): vertices are matched in the
-    features and in the smoothed features, and a fine match is kept where the coarse one
-    confirms it (:func:`~md_classic.correspond.match_two_scales`).
+    features and in the smoothed features, and a coarse match is used where the fine one failed
+    its check (:func:`~md_classic.correspond.match_two_scales`).
     match_search: ``"candidates"`` (default: exact scores over the target pixels an approximate
     search keeps, see :func:`~md_classic.correspond.match_vertices`) or ``"exact"`` (every
     pixel at full channels; the same matches up to rare near-ties, slower).

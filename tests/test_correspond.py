@@ -231,13 +231,20 @@ def test_bilinear_refinement_is_closer_than_the_soft_argmax(case):
         match_vertices(case.vertices, vis, cam, frames, 0, refine="quadratic")
 
 
-def _median_error(case, m):
+def _match_errors(case, m) -> np.ndarray:
+    """Errors (feature pixels) of the kept matches of frames 1.. against the true projections."""
+    cam = case.camera.scaled(case.features.shape[2:])
     e = []
     for l in range(1, m.uv.shape[0]):
         kept = m.weight[l] > 0
-        true_uv, _ = project(case.gt_frames[l][m.vertices], case.camera.scaled(case.features.shape[2:]))
+        true_uv, _ = project(case.gt_frames[l][m.vertices], cam)
         e.append(np.linalg.norm(m.uv[l] - true_uv, axis=1)[kept])
-    return float(np.median(np.concatenate(e))), float(np.mean(m.weight[1:] > 0))
+    return np.concatenate(e)
+
+
+def _median_error(case, m):
+    e = _match_errors(case, m)
+    return float(np.median(e)), len(e) / (m.weight[1:].size)
 
 
 def test_smoothing_is_a_renormalised_gaussian_blur():
@@ -258,20 +265,20 @@ def test_smoothing_is_a_renormalised_gaussian_blur():
     assert frames.n_frames == 1 and np.abs(frames.frame(0).unit() - got).max() < 1e-6
 
 
-def test_fusion_keeps_confirmed_fine_matches_and_falls_back_to_coarse_ones():
+def test_fusion_keeps_passing_fine_matches_and_fills_in_coarse_ones():
     L, n = 2, 4
     base = dict(vertices=np.arange(n), cos=np.ones((L, n)), fb_error=np.zeros((L, n)),
                 reference_uv=np.zeros((n, 2)))
     fine_uv = np.zeros((L, n, 2))
-    coarse_uv = fine_uv.copy()
-    coarse_uv[1, 1] = [3.0, 0.0]  # disagrees by 3 px
+    coarse_uv = fine_uv + [3.0, 0.0]  # the coarse scale disagrees by 3 px everywhere
     fine_w = np.array([[0, 0, 0, 0], [0.8, 0.8, 0.0, 0.0]])
-    coarse_w = np.array([[0, 0, 0, 0], [0.6, 0.6, 0.6, 0.0]])
+    coarse_w = np.array([[0, 0, 0, 0], [0.6, 0.0, 0.6, 0.0]])
     fine = Matches(uv=fine_uv, weight=fine_w, **base)
     coarse = Matches(uv=coarse_uv, weight=coarse_w, **base)
-    m = fuse_matches(fine, coarse, agree_px=2.0, coarse_weight=0.5)
-    assert np.allclose(m.weight[1], [0.8, 0.3, 0.3, 0.0])  # fine, coarse (disagreement), coarse, none
-    assert np.allclose(m.uv[1, 1], [3.0, 0.0]) and np.allclose(m.uv[1, 0], 0.0)
+    m = fuse_matches(fine, coarse, coarse_weight=0.5)
+    assert np.allclose(m.weight[1], [0.8, 0.8, 0.3, 0.0])  # fine, fine, coarse (fine failed), none
+    assert np.allclose(m.uv[1, :2], 0.0) and np.allclose(m.uv[1, 2], [3.0, 0.0])
+    assert np.all(m.weight[0] == 0)
     with pytest.raises(ValueError, match="same vertices"):
         fuse_matches(fine, Matches(**{**base, "vertices": np.arange(1, n + 1)}, uv=coarse_uv, weight=coarse_w))
 
@@ -281,8 +288,13 @@ def test_two_scales_beat_one_on_noisy_features():
     vis, cam, frames = _setup(noisy)
     one = match_vertices(noisy.vertices, vis, cam, frames, 0)
     two = match_two_scales(noisy.vertices, vis, cam, frames, 0)
-    (e1, kept1), (e2, kept2) = _median_error(noisy, one), _median_error(noisy, two)
-    assert e2 < 0.85 * e1 and kept2 > kept1, (e1, e2, kept1, kept2)
+    e1, e2 = _match_errors(noisy, one), _match_errors(noisy, two)
+    # more matches within a pixel of the truth, and no worse a median: the coarse matches that
+    # fill in where the fine ones failed are mostly good ones
+    assert (e2 <= 1).sum() > 1.3 * (e1 <= 1).sum() and np.median(e2) <= np.median(e1), \
+        ((e1 <= 1).sum(), (e2 <= 1).sum(), np.median(e1), np.median(e2))
+    passed = one.weight > 0
+    assert np.array_equal(two.uv[passed], one.uv[passed])  # passing fine matches are kept as they are
     off = match_two_scales(noisy.vertices, vis, cam, frames, 0, sigma=0.0)
     assert np.array_equal(off.uv, one.uv) and np.array_equal(off.weight, one.weight)
 
