@@ -278,6 +278,9 @@ def principal_directions(x: np.ndarray, k: int) -> np.ndarray:
     return np.ascontiguousarray(vecs[:, ::-1][:, :k]).astype(np.float32)
 
 
+_APPROX_ROWS = 256  # footprint pixels per block of the candidate search's approximate scores
+
+
 class _CandidateSearch:
     """Candidate target pixels of one frame, then exact vertex scores over them.
 
@@ -306,10 +309,17 @@ class _CandidateSearch:
         column [h*w] the column of each pixel in U (-1 outside))."""
         h, w = self.size
         if self.basis is None:
-            approx = self.ref_fp @ fr.unit().T  # [f, h*w]
+            R, Tt = self.ref_fp, fr.unit().T  # approximate scores R @ Tt: [f, h*w]
         else:
-            approx = self.ref_k @ fr.project(self.basis).T
-        keep = (approx >= approx.max(axis=1, keepdims=True) - self.margin).any(axis=0)
+            R, Tt = self.ref_k, fr.project(self.basis).T
+        Tt = np.ascontiguousarray(Tt)
+        # in blocks of footprint rows: the full [f, h*w] score map (~100 MB for an SMPL-sized
+        # footprint at 88x160) would be written and read back twice
+        keep = np.zeros(h * w, dtype=bool)
+        for s in range(0, len(R), _APPROX_ROWS):
+            approx = R[s:s + _APPROX_ROWS] @ Tt
+            approx -= approx.max(axis=1, keepdims=True) - self.margin
+            keep |= (approx >= 0).any(axis=0)
         # with the 8-neighbours, so the refinement window of any maximum is in the set
         U = np.flatnonzero(_dilate(keep.reshape(h, w), 1).ravel())
         column = np.full(h * w, -1, dtype=np.int64)
