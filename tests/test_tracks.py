@@ -129,3 +129,30 @@ def test_cli_takes_tracks(jump, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["tracks"]["points"] == c.gt_vertices.shape[1]
     assert rep["match_stats"][1]["inlier_share"] == 1.0 and rep["match_stats"][1]["median_cos"] is None
+
+
+def _pose_fitting_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "pose_fitting.py"
+    spec = importlib.util.spec_from_file_location("pose_fitting_bench_tracks", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("name", ["humanoid_walk", "creature_bend"])
+def test_benchmark_perfect_tracks_are_the_true_visible_projections(name):
+    """pose_fitting.py --perfect-tracks: the tracks name every vertex, hide the occluded ones,
+    and a fit to them follows the motion better than one to the (tiny, noisy) features."""
+    pf = _pose_fitting_module()
+    case = pf.CASES[name](0.1, fs=(22, 40), channels=16, L=6)
+    tr = pf.perfect_tracks(case)
+    L, N = case["gt_vertices"].shape[:2]
+    assert tr["uv"].shape == (L, N, 2) and tr["weight"].shape == (L, N)
+    assert 0.2 < tr["weight"].mean() < 0.9  # a camera sees part of the mesh, never all of it
+    key = "MPJPE" if case["gt_joints"] is not None else "PVE"
+    with_tracks = pf.run_md(case, "correspondence", tracks=tr)[key]
+    with_features = pf.run_md(case, "correspondence")[key]
+    assert with_tracks < with_features, (with_tracks, with_features)
