@@ -248,7 +248,7 @@ def perfect_tracks(case, supersample: int = 4) -> dict:
     ray hits first, cast at ``supersample`` x the feature resolution), 0 where it is hidden."""
     from md_classic.camera import load_camera, project
     from md_classic.io.mesh import normalize_like_reference
-    from md_classic.raycast import cast_face_ids
+    from md_classic.raycast import cast_face_ids, visibility_from_face_ids
 
     cam, F = case["camera"], np.asarray(case["faces"], np.int64)
     gt = case["gt_vertices"]
@@ -261,8 +261,7 @@ def perfect_tracks(case, supersample: int = 4) -> dict:
     uv = np.stack([project(v, cam)[0] for v in gt])
     weight = np.zeros(gt.shape[:2])
     for l, v in enumerate(gt):
-        ids = cast_face_ids(v, F, cast_cam, "embreex")
-        weight[l, np.unique(F[ids[ids >= 0]])] = 1.0
+        weight[l] = visibility_from_face_ids(cast_face_ids(v, F, cast_cam, "embreex"), F, len(v))[1]
     return {"vertices": np.arange(gt.shape[1]), "uv": uv, "weight": weight}
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import md_classic
 from md_classic.camera import project
 from md_classic.metrics import mpjpe
-from md_classic.raycast import cast_face_ids
+from md_classic.raycast import cast_face_ids, visibility_from_face_ids
 from md_classic.synthetic_rigs import make_rig_case, write_rig_glb
 
 case = make_rig_case("humanoid", "walk", n_frames=12, feature_size=(44, 80), n_channels=32, noise=0.02)
@@ -33,8 +33,7 @@ uv += rng.normal(0.0, 1.5, uv.shape)
 faces = np.asarray(case.rig.faces)
 for l, v in enumerate(case.gt_vertices):  # a tracker loses points that are hidden
     ids = cast_face_ids(v, faces, case.camera.scaled((4 * 44, 4 * 80)), "embreex")
-    seen = np.zeros(len(v), bool)
-    seen[faces[ids[ids >= 0]].ravel()] = True
+    _, seen = visibility_from_face_ids(ids, faces, len(v))
     uv[l, ~seen[vertices]] = np.nan
 tracks = os.path.join(d, "tracks.npz")
 np.savez(tracks, vertices=vertices, uv=uv)

@@ -482,18 +482,13 @@ def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, 
     ``COARSE_CHANNELS`` principal directions. ``sigma`` <= 0 gives the fine matches alone.
     """
     fine = match_vertices(vertices, visible, camera, unit_frames, reference_frame, **match_kw)
-    if not sigma or sigma <= 0:
+    if sigma is None or sigma <= 0:
         return fine
     h, w = camera.image_size
-    basis = None
-    ref_frame = _frame_reader(unit_frames)(reference_frame)
-    A = ref_frame.rows(np.arange(1)).shape[1]
-    if A > COARSE_CHANNELS:
-        idx = np.flatnonzero(visible)
-        uv, _ = project(np.asarray(vertices, np.float64)[idx], camera)
-        px = np.clip(np.floor(uv).astype(np.int64), 0, [w - 1, h - 1])
-        pixels = np.unique(px[:, 1] * w + px[:, 0])
-        basis = principal_directions(ref_frame.rows(pixels), COARSE_CHANNELS)
+    uv, _ = project(np.asarray(vertices, np.float64)[np.flatnonzero(visible)], camera)
+    px = np.clip(np.floor(uv).astype(np.int64), 0, [w - 1, h - 1])
+    footprint = _frame_reader(unit_frames)(reference_frame).rows(np.unique(px[:, 1] * w + px[:, 0]))
+    basis = principal_directions(footprint, COARSE_CHANNELS) if footprint.shape[1] > COARSE_CHANNELS else None
     coarse_kw = {k: v for k, v in match_kw.items() if k != "channels"}
     coarse = match_vertices(vertices, visible, camera, SmoothedFrames(unit_frames, (h, w), sigma, basis),
                             reference_frame, **coarse_kw)

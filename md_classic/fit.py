@@ -329,13 +329,12 @@ def setup_problem(mesh, camera, features, *, model: str = "njf", reference_frame
                       normalise=bool(normalise), fitted_index=fitted_index)
 
 
-def tracks_matches(prob: FitProblem, tracks, tracks_name=None):
+def tracks_matches(prob: FitProblem, tracks):
     """The :class:`~md_classic.correspond.Matches` of user-supplied 2-D tracks (a .npz path or a
     mapping, :mod:`md_classic.io.tracks`) for the problem's fitted model; an input error naming
     the file when the tracks do not fit the mesh or video, or when the mesh was decimated (its
     vertices are then new points that no track can name)."""
-    name = tracks_name if tracks_name is not None else (
-        os.fspath(tracks) if isinstance(tracks, (str, os.PathLike)) else None)
+    name = os.fspath(tracks) if isinstance(tracks, (str, os.PathLike)) else None
     if prob.fitted_index is None:
         raise InputError(name, "tracks name input-mesh vertices, but the mesh was decimated for fitting "
                                "(raise max_vertices / --max-vertices above its vertex count)")

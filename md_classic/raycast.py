@@ -111,6 +111,16 @@ def cast_face_ids(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
     return ids.reshape(H, W).astype(np.int32)
 
 
+def visibility_from_face_ids(face_ids: np.ndarray, faces: np.ndarray, n_vertices: int):
+    """(faces [M] bool: hit first by some pixel's ray, vertices [N] bool: corners of those faces)
+    from a cast's face ids (any shape, -1 on misses; :func:`cast_face_ids`)."""
+    seen_faces = np.zeros(len(faces), dtype=bool)
+    seen_faces[np.unique(face_ids[face_ids >= 0])] = True
+    seen_vertices = np.zeros(int(n_vertices), dtype=bool)
+    seen_vertices[np.asarray(faces)[seen_faces].ravel()] = True
+    return seen_faces, seen_vertices
+
+
 def ray_barycentrics(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """Barycentrics of ray/plane intersections.
 

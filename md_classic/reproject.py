@@ -19,7 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .camera import Camera, project
-from .raycast import cast_face_ids
+from .raycast import cast_face_ids, visibility_from_face_ids
 
 
 @dataclass
@@ -172,13 +172,10 @@ def reproject_reference(vertices: np.ndarray, faces: np.ndarray, reference: np.n
     reference: [h, w, A] unit-normalised reference-frame features;
     video_camera: the camera at video resolution (H, W).
     """
-    N, M = len(vertices), len(faces)
+    N = len(vertices)
     ids = cast_face_ids(vertices, faces, video_camera, backend)
     footprint = ids >= 0
-    visible_faces = np.zeros(M, dtype=bool)
-    visible_faces[np.unique(ids[footprint])] = True
-    visible_vertices = np.zeros(N, dtype=bool)
-    visible_vertices[faces[visible_faces].ravel()] = True
+    visible_faces, visible_vertices = visibility_from_face_ids(ids, faces, N)
     uv, _ = project(np.asarray(vertices, dtype=np.float64)[visible_vertices], video_camera)
     vertex_features = np.zeros((N, reference.shape[2]), dtype=np.float32)
     vertex_features[visible_vertices] = sample_bilinear_align_corners(reference, uv, video_camera.image_size)

@@ -7,6 +7,18 @@ from md_classic.camera import Camera
 from md_classic.models.base import AnimationModel, ParamGroup
 
 
+def load_benchmark(name: str):
+    """The module ``benchmarks/<name>.py`` (benchmarks are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"{name}_bench", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def icosphere(subdivisions: int = 2, radius: float = 0.5):
     import trimesh
 

@@ -3,9 +3,6 @@
 Tiny cases from benchmarks/pose_fitting.py's own builders (4 frames, 22x40 features, 16
 channels): one rig (skin model, joints) and one NJF case. Skipped without torch.
 """
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -14,17 +11,15 @@ torch = pytest.importorskip("torch", reason="torch not installed (validation ext
 
 from md_classic.reference.compare import run_published  # noqa: E402
 
+from helpers import load_benchmark  # noqa: E402
+
 ITERS = 4
 TINY = {"fs": (22, 40), "channels": 16, "L": 4}
 
 
 @pytest.fixture(scope="module")
 def pf():
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "pose_fitting.py"
-    spec = importlib.util.spec_from_file_location("pose_fitting_bench", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("pose_fitting")
 
 
 @pytest.mark.parametrize("name", ["humanoid_walk", "creature_bend"])

@@ -12,7 +12,7 @@ from md_classic.io.tracks import load_tracks
 from md_classic.metrics import mpjpe
 from md_classic.synthetic_rigs import make_rig_case, write_rig_glb
 
-from helpers import front_camera, icosphere
+from helpers import front_camera, icosphere, load_benchmark
 
 SIZE = dict(n_frames=8, feature_size=(44, 80), n_channels=16, noise=0.02, supersample=4)
 
@@ -131,22 +131,11 @@ def test_cli_takes_tracks(jump, tmp_path):
     assert rep["match_stats"][1]["inlier_share"] == 1.0 and rep["match_stats"][1]["median_cos"] is None
 
 
-def _pose_fitting_module():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "pose_fitting.py"
-    spec = importlib.util.spec_from_file_location("pose_fitting_bench_tracks", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.parametrize("name", ["humanoid_walk", "creature_bend"])
 def test_benchmark_perfect_tracks_are_the_true_visible_projections(name):
     """pose_fitting.py --perfect-tracks: the tracks name every vertex, hide the occluded ones,
     and a fit to them follows the motion better than one to the (tiny, noisy) features."""
-    pf = _pose_fitting_module()
+    pf = load_benchmark("pose_fitting")
     case = pf.CASES[name](0.1, fs=(22, 40), channels=16, L=6)
     tr = pf.perfect_tracks(case)
     L, N = case["gt_vertices"].shape[:2]
