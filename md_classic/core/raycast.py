@@ -121,6 +121,21 @@ def visibility_from_face_ids(face_ids: np.ndarray, faces: np.ndarray, n_vertices
     return seen_faces, seen_vertices
 
 
+def seen_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera, backend: str = "open3d") -> np.ndarray:
+    """Which vertices the camera sees in each posed frame: [L, N] bool.
+
+    vertices: [L, N, 3] posed meshes; faces: [M, 3]; camera: the camera whose pixel rays are
+    cast (one per pixel centre of its image size). A vertex is seen in a frame when one of its
+    faces is the first hit of some pixel's ray (:func:`visibility_from_face_ids`): at a coarse
+    resolution a vertex that owns no pixel (hidden, or on a sliver seen edge-on) is not seen.
+    """
+    V = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    rays = pixel_rays(camera)  # once for every frame: the camera does not move
+    return np.stack([visibility_from_face_ids(cast_face_ids(v, faces, camera, backend, rays=rays), faces,
+                                              V.shape[1])[1] for v in V])
+
+
 def ray_barycentrics(origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """Barycentrics of ray/plane intersections.
 

@@ -18,7 +18,7 @@ vertex into each frame and then fits the pose to those 2-D matches (``objective.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,6 +61,19 @@ class Matches:
                        self.fb_error[:, keep], self.reference_uv[keep],
                        None if self.alt_uv is None else self.alt_uv[:, keep],
                        None if self.alt_cos is None else self.alt_cos[:, keep])
+
+    def seen_only(self, seen: np.ndarray) -> "Matches":
+        """These matches with the weight of every (frame, vertex) the pose does not show set to 0.
+
+        seen: [L, N] bool over the mesh's vertices (indexed like ``vertices``), e.g. the
+        visibility of a fitted pose (:func:`md_classic.core.raycast.seen_vertices`). A vertex
+        hidden in frame l has no true place in that frame's features: its argmax lands on
+        whatever looks alike in front of it (the mirror limb, when mirror parts share features).
+        """
+        seen = np.asarray(seen, dtype=bool)
+        if seen.ndim != 2 or seen.shape[0] != self.uv.shape[0]:
+            raise ValueError(f"seen must be [L={self.uv.shape[0]}, N] bool, got shape {seen.shape}")
+        return replace(self, weight=np.where(seen[:, self.vertices], self.weight, 0.0))
 
     def stats(self) -> list[dict]:
         """Per-frame match statistics: share of vertices kept, median cosine and fb error."""

@@ -47,6 +47,8 @@ class CorrespondenceRecord:
     n_handles: int | None = None
     n_fit_vertices: int | None = None
     ambiguity: dict | None = None  # experimental candidate matching (issue 14): mode, alternative_share
+    # the occlusion pass (issue 14): mode, lookalike_share, applied, hidden_share
+    occlusion: dict | None = None
 
 
 @dataclass
@@ -143,6 +145,8 @@ class FitResult:
             out["correspondence_terms"] = c.terms
             if c.ambiguity is not None:
                 out["ambiguity"] = c.ambiguity
+            if c.occlusion is not None:
+                out["occlusion"] = c.occlusion
         if self.refinement_terms is not None:
             out["refinement_terms"] = self.refinement_terms
         out["match_stats"] = self.match_stats
@@ -582,12 +586,26 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         view_pairs = [(c, m.subset(rows)) for c, m in view_pairs]
         n_sub = int(len(rows))
     smooth_options = SmoothOptions(schedule=cc.schedule, ftol=cc.ftol, time_limit=_remaining(deadline))
-    ambiguity = None
-    if obj_matches.alt_uv is None:
+    ambiguity = occlusion = None
+    if cc.ambiguity == "off":
         corr = CorrespondenceObjective(obj_model, prob.camera, obj_matches, corr_weights, match_weight=w.match,
                                        isometry_weight=w.isometry, acceleration_weight=w.acceleration,
                                        acceleration_groups=RIG_ACCELERATION_GROUPS, views=view_pairs)
-        res = minimize_smooth(corr, basis, smooth_options, progress=cfg.output.progress)
+        probe = None
+        occlusion = _occlusion_mode(prob)
+        if occlusion["applied"]:
+            probe, corr, occlusion["hidden_share"] = _occlusion_probe(
+                prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
+                rows if n_sub is not None else None, smooth_options)
+        if probe is not None and probe.interrupted:
+            res = probe  # Ctrl-C in the probe: its best point is the best result so far
+        else:
+            res = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
+                                  progress=cfg.output.progress)
+            if probe is not None:  # one record: the probe's stages first
+                res.stages = [dict(st, stage="occlusion probe: " + st["stage"]) for st in probe.stages] + res.stages
+                res.history = probe.history + res.history
+                res.n_evaluations += probe.n_evaluations
     else:  # experimental (issue 14): second candidate matches where the features are ambiguous
         from ..optim import ambiguity as amb
 
@@ -603,7 +621,7 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         res.params = fit_model.full_params(res.params)
         res.coeffs = fit_model.full_deviation(res.coeffs)
     timings["optimisation"] = time.perf_counter() - t
-    record = CorrespondenceRecord(res.fun, res.terms, n_handles, n_sub, ambiguity)
+    record = CorrespondenceRecord(res.fun, res.terms, n_handles, n_sub, ambiguity, occlusion)
     refinement_terms = None
     if cfg.objective == "correspondence+render" and not res.interrupted:
         t = time.perf_counter()
@@ -618,6 +636,62 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         timings["refinement"] = time.perf_counter() - t
         refinement_terms = res.terms
     return res, record, refinement_terms
+
+
+# the occlusion probe: the schedule's first stage, at most this many L-BFGS iterations (a rough
+# pose is enough to tell which vertices each frame hides; CesiumMan realistic: probe of 60
+# iterations 0.664 of static, of the whole schedule 0.677)
+OCCLUSION_PROBE_ITERATIONS = 60
+
+
+def _occlusion_mode(prob: FitProblem) -> dict:
+    """Whether the correspondence fit runs its occlusion probe: {mode, lookalike_share, applied}
+    (auto: when :func:`~md_classic.matching.occlusion.lookalike_share` of the reference frame
+    reaches LOOKALIKE_SHARE)."""
+    from ..matching.occlusion import LOOKALIKE_SHARE, lookalike_share
+
+    mode = prob.config.correspondence.occlusion
+    share = None
+    if mode == "auto" and prob.tracks is None:
+        share = lookalike_share(prob.reference.vertex_features, prob.reference.visible_vertices,
+                                prob.built.model.rest_vertices)
+    applied = mode == "on" or (share is not None and share >= LOOKALIKE_SHARE)
+    return {"mode": mode, "lookalike_share": share, "applied": bool(applied)}
+
+
+def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
+                     rows, smooth_options):
+    """A short fit, then the correspondence objective without the matches of the vertices its
+    pose hides (in every view: :func:`~md_classic.matching.occlusion.drop_hidden` at feature
+    resolution). Returns (the probe's OptimizeResult, the new objective, share of the first
+    view's matches dropped). rows: the fitted vertex subset (None: all).
+
+    Why a fit and not the reference pose: a limb that moved is hidden where it now is, not
+    where it was. Why the full schedule again from the rest pose afterwards, not from the
+    probe: where half of a limb's matches sat on its look-alike, the probe (and a full fit) put
+    the limb between the two; started there, the re-fit stays (CesiumMan realistic: 0.750 of
+    static from the probe, 0.664 from the rest pose).
+    """
+    from ..matching.occlusion import drop_hidden
+
+    cfg, w = prob.config, prob.config.weights
+    robust, iters = smooth_options.schedule[0]
+    probe_options = replace(smooth_options, schedule=((robust, min(int(iters), OCCLUSION_PROBE_ITERATIONS)),))
+    probe = minimize_smooth(corr, basis, probe_options, progress=cfg.output.progress)
+    if probe.interrupted:
+        return probe, corr, 0.0
+    try:
+        V = fit_model.vertices(probe.params)  # [L, N, 3] the whole mesh, fitting frame
+        faces = np.asarray(prob.built.model.faces, np.int64)
+        matches, hidden = drop_hidden(obj_matches, V, faces, prob.camera, cfg.backend, rows)
+        views = [(c, drop_hidden(m, V, faces, c, cfg.backend, rows)[0]) for c, m in view_pairs]
+    except KeyboardInterrupt:  # between the two fits: keep the probe's result
+        probe.interrupted, probe.message = True, "interrupted; best result so far kept"
+        return probe, corr, 0.0
+    corr = CorrespondenceObjective(obj_model, prob.camera, matches, corr_weights, match_weight=w.match,
+                                   isometry_weight=w.isometry, acceleration_weight=w.acceleration,
+                                   acceleration_groups=RIG_ACCELERATION_GROUPS, views=views)
+    return probe, corr, hidden
 
 
 def _run_reference(prob: FitProblem, basis, deadline):
