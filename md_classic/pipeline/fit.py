@@ -47,7 +47,7 @@ class CorrespondenceRecord:
     n_handles: int | None = None
     n_fit_vertices: int | None = None
     ambiguity: dict | None = None  # experimental candidate matching (issue 14): mode, alternative_share
-    # the occlusion pass (issue 14): mode, lookalike_share, applied, hidden_share
+    # the occlusion probe (issue 14): mode, lookalike_share, applied, dropped_share
     occlusion: dict | None = None
 
 
@@ -594,11 +594,11 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         probe = None
         occlusion = _occlusion_mode(prob)
         if occlusion["applied"]:
-            probe, corr, occlusion["hidden_share"] = _occlusion_probe(
+            probe, corr, occlusion["dropped_share"] = _occlusion_probe(
                 prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
                 rows if n_sub is not None else None, smooth_options)
-        if probe is not None and probe.interrupted:
-            res = probe  # Ctrl-C in the probe: its best point is the best result so far
+        if probe is not None and (probe.interrupted or probe.message == "time limit reached"):
+            res = probe  # Ctrl-C or the time limit in the probe: its best point is the best result so far
         else:
             res = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
                                   progress=cfg.output.progress)
@@ -662,15 +662,17 @@ def _occlusion_mode(prob: FitProblem) -> dict:
 def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
                      rows, smooth_options):
     """A short fit, then the correspondence objective without the matches of the vertices its
-    pose hides (in every view: :func:`~md_classic.matching.occlusion.drop_hidden` at feature
-    resolution). Returns (the probe's OptimizeResult, the new objective, share of the first
-    view's matches dropped). rows: the fitted vertex subset (None: all).
+    pose shows in no feature pixel (in every view: :func:`~md_classic.matching.occlusion.drop_hidden`
+    with the view's camera at feature resolution). Returns (the probe's OptimizeResult, the new
+    objective, share of the first view's weighted matches dropped). rows: the fitted vertex
+    subset (None: all).
 
     Why a fit and not the reference pose: a limb that moved is hidden where it now is, not
     where it was. Why the full schedule again from the rest pose afterwards, not from the
-    probe: where half of a limb's matches sat on its look-alike, the probe (and a full fit) put
-    the limb between the two; started there, the re-fit stays (CesiumMan realistic: 0.750 of
-    static from the probe, 0.664 from the rest pose).
+    probe: where half of a limb's matches sat on its look-alike, the probe put the limb between
+    the two places, and a fit started there stays (CesiumMan realistic: 0.750 of static from
+    the probe, 0.664 from the rest pose). Why feature resolution: at the video resolution the
+    gain is gone (0.741; md_classic.matching.occlusion).
     """
     from ..matching.occlusion import drop_hidden
 
@@ -678,12 +680,12 @@ def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, 
     robust, iters = smooth_options.schedule[0]
     probe_options = replace(smooth_options, schedule=((robust, min(int(iters), OCCLUSION_PROBE_ITERATIONS)),))
     probe = minimize_smooth(corr, basis, probe_options, progress=cfg.output.progress)
-    if probe.interrupted:
+    if probe.interrupted or probe.message == "time limit reached":
         return probe, corr, 0.0
     try:
         V = fit_model.vertices(probe.params)  # [L, N, 3] the whole mesh, fitting frame
         faces = np.asarray(prob.built.model.faces, np.int64)
-        matches, hidden = drop_hidden(obj_matches, V, faces, prob.camera, cfg.backend, rows)
+        matches, dropped = drop_hidden(obj_matches, V, faces, prob.camera, cfg.backend, rows)
         views = [(c, drop_hidden(m, V, faces, c, cfg.backend, rows)[0]) for c, m in view_pairs]
     except KeyboardInterrupt:  # between the two fits: keep the probe's result
         probe.interrupted, probe.message = True, "interrupted; best result so far kept"
@@ -691,7 +693,7 @@ def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, 
     corr = CorrespondenceObjective(obj_model, prob.camera, matches, corr_weights, match_weight=w.match,
                                    isometry_weight=w.isometry, acceleration_weight=w.acceleration,
                                    acceleration_groups=RIG_ACCELERATION_GROUPS, views=views)
-    return probe, corr, hidden
+    return probe, corr, dropped
 
 
 def _run_reference(prob: FitProblem, basis, deadline):
