@@ -233,7 +233,9 @@ def test_time_limit_bounds_the_default_fit(inputs, tmp_path, monkeypatch, capsys
     assert [s["robust"] for s in rep["stages"]] == ["huber"]  # the second penalty never started
     # 5 fake seconds = a handful of L-BFGS iterations, against hundreds without the limit
     assert rep["n_evaluations"] <= 20 < free["n_evaluations"] / 5
-    assert free["message"] == "converged" and len(free["stages"]) == 2
+    assert free["message"] == "converged"
+    # the schedule's two stages (after the occlusion probe's, when its look-alike test runs it)
+    assert len([s for s in free["stages"] if not s["stage"].startswith("occlusion probe")]) == 2
 
 
 def test_time_limit_is_one_budget_for_correspondence_and_refinement(inputs, monkeypatch):

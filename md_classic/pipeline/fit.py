@@ -594,6 +594,10 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         probe = None
         occlusion = _occlusion_mode(prob)
         if occlusion["applied"]:
+            share = occlusion["lookalike_share"]
+            _say(cfg, ("distant parts look alike" if share is None else
+                       f"{100 * share:.0f}% of the reference vertices have a distant look-alike")
+                 + ": a first fit finds which vertices each frame shows, their matches alone are fitted")
             probe, corr, occlusion["dropped_share"] = _occlusion_probe(
                 prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
                 rows if n_sub is not None else None, smooth_options)
