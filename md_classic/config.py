@@ -239,8 +239,8 @@ def parse_weights(text: str) -> dict:
 
 # experimental candidate matching (issue 14; md_classic.optim.ambiguity.AMBIGUITY_MODES, tested equal)
 AMBIGUITY_MODES = ("off", "candidates", "tracked", "parts")
-# the correspondence fit's occlusion pass (md_classic.pipeline.fit._occlusion_probe)
-OCCLUSION_MODES = ("auto", "on", "off")
+# the correspondence fit's handling of look-alike parts (md_classic.matching.lookalike)
+LOOKALIKE_MODES = ("auto", "on", "off")
 
 @dataclass(frozen=True)
 class ModelConfig(_Group):
@@ -385,10 +385,11 @@ class CorrespondenceConfig(_Group):
                                    "matches), tracked (windows outwards from the reference frame), parts (rig "
                                    "part swaps tested on the render objective); docs/issue14_realistic_features.md",
                             choices=AMBIGUITY_MODES, applies=_is_correspondence)
-    occlusion: str = option("auto", "drop the matches of vertices a first fitted pose hides, then fit: on, off, "
-                                    "or auto (on when the reference frame shows distant parts that look alike, "
-                                    "where a hidden vertex's match lands on its look-alike in front of it)",
-                            choices=OCCLUSION_MODES, applies=_is_correspondence)
+    lookalike: str = option("auto", "where distant parts look alike (mirror limbs): ambiguous matches take the "
+                                    "candidate that continues the vertex's motion, and a first fit's pose drops "
+                                    "the matches of vertices it shows in no feature pixel; auto: when 10% of the "
+                                    "reference vertices have a distant look-alike, on, off",
+                            choices=LOOKALIKE_MODES, applies=_is_correspondence)
     fit_vertices: int | None = option(None, "correspondence fit over at most N vertices spread by farthest-point "
                                             "sampling (faster on dense meshes, costs accuracy; 0 or none = all)",
                                       parse=parse_fit_vertices, metavar="N", applies=_is_correspondence)
@@ -412,7 +413,7 @@ class CorrespondenceConfig(_Group):
         self._set("ftol", _check_float(self.ftol, *self._where("ftol"), positive=True, allow_none=True))
         self._set("njf_handles", _check_int(self.njf_handles, *self._where("njf_handles"), 0, allow_none=True,
                                             what=" (0 = per-face Jacobians)"))
-        _check_choice(self.occlusion, *self._where("occlusion"), OCCLUSION_MODES)
+        _check_choice(self.lookalike, *self._where("lookalike"), LOOKALIKE_MODES)
         self._set("fit_vertices", _check_int(self.fit_vertices, *self._where("fit_vertices"), 1, allow_none=True,
                                              what=" (None for all vertices)"))
 

@@ -47,8 +47,8 @@ class CorrespondenceRecord:
     n_handles: int | None = None
     n_fit_vertices: int | None = None
     ambiguity: dict | None = None  # experimental candidate matching (issue 14): mode, alternative_share
-    # the occlusion probe (issue 14): mode, lookalike_share, applied, dropped_share
-    occlusion: dict | None = None
+    # look-alike parts (issue 14): mode, lookalike_share, applied, switched_share, dropped_share
+    lookalike: dict | None = None
 
 
 @dataclass
@@ -145,8 +145,8 @@ class FitResult:
             out["correspondence_terms"] = c.terms
             if c.ambiguity is not None:
                 out["ambiguity"] = c.ambiguity
-            if c.occlusion is not None:
-                out["occlusion"] = c.occlusion
+            if c.lookalike is not None:
+                out["lookalike"] = c.lookalike
         if self.refinement_terms is not None:
             out["refinement_terms"] = self.refinement_terms
         out["match_stats"] = self.match_stats
@@ -325,6 +325,8 @@ class FitProblem:
     matches: object = None
     views: list = field(default_factory=list)
     tracks: dict | None = None
+    # look-alike parts (:func:`_lookalike_mode`, set by :func:`match`; None: not looked at)
+    lookalike: dict | None = None
     t_start: float = 0.0  # perf_counter() when setup began (the fit's total time)
     output_mesh: object = None  # md_classic.io.look.OutputMesh: the input mesh the outputs animate
 
@@ -533,11 +535,19 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
         prob.tracks = {"points": int(len(prob.matches.vertices)),
                        "used_share": float((prob.matches.weight > 0).mean())}
     else:
+        from ..matching.lookalike import CANDIDATE_RADIUS, track_candidates
+
+        correspondence = cfg.objective.startswith("correspondence")
+        experimental = cfg.correspondence.ambiguity != "off" and correspondence
+        prob.lookalike = _lookalike_mode(prob) if correspondence and not experimental else None
+        tracked = prob.lookalike is not None and prob.lookalike["applied"]
         alternatives = {}
-        if cfg.correspondence.ambiguity != "off" and cfg.objective.startswith("correspondence"):
+        if experimental:
             from ..optim.ambiguity import ALT_RADIUS  # second candidates at least this far from the first
 
             alternatives = {"alternatives": ALT_RADIUS}
+        elif tracked:
+            alternatives = {"alternatives": CANDIDATE_RADIUS}
         _say(cfg, f"matching {int(prob.reference.visible_vertices.sum())} visible vertices into {L} frames "
                   f"({mc.search} search)")
         prob.matches = match_two_scales(np.asarray(prob.built.model.rest_vertices, np.float64),
@@ -545,6 +555,13 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
                                         UnitFrames(prob.features, prob.objective.pixel_norms), prob.reference_frame,
                                         sigma=mc.smoothing, channels=mc.channels, search=mc.search,
                                         **alternatives)
+        if tracked:
+            share = prob.lookalike["lookalike_share"]
+            _say(cfg, ("distant parts look alike" if share is None else
+                       f"{100 * share:.0f}% of the reference vertices have a distant look-alike")
+                 + ": ambiguous matches follow each vertex's motion; a first fit then finds which vertices "
+                   "each frame shows")
+            prob.matches, prob.lookalike["switched_share"] = track_candidates(prob.matches, prob.reference_frame)
     prob.views = [setup_view(prob, c, f, image_size=cfg.model.image_size, backend=cfg.backend,
                              match_channels=mc.channels, match_search=mc.search, match_smoothing=mc.smoothing)
                   for c, f in views]
@@ -586,19 +603,15 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         view_pairs = [(c, m.subset(rows)) for c, m in view_pairs]
         n_sub = int(len(rows))
     smooth_options = SmoothOptions(schedule=cc.schedule, ftol=cc.ftol, time_limit=_remaining(deadline))
-    ambiguity = occlusion = None
+    ambiguity = lookalike = None
     if cc.ambiguity == "off":
         corr = CorrespondenceObjective(obj_model, prob.camera, obj_matches, corr_weights, match_weight=w.match,
                                        isometry_weight=w.isometry, acceleration_weight=w.acceleration,
                                        acceleration_groups=RIG_ACCELERATION_GROUPS, views=view_pairs)
         probe = None
-        occlusion = _occlusion_mode(prob)
-        if occlusion["applied"]:
-            share = occlusion["lookalike_share"]
-            _say(cfg, ("distant parts look alike" if share is None else
-                       f"{100 * share:.0f}% of the reference vertices have a distant look-alike")
-                 + ": a first fit finds which vertices each frame shows, their matches alone are fitted")
-            probe, corr, occlusion["dropped_share"] = _occlusion_probe(
+        lookalike = prob.lookalike
+        if lookalike is not None and lookalike["applied"]:
+            probe, corr, lookalike["dropped_share"] = _occlusion_probe(
                 prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
                 rows if n_sub is not None else None, smooth_options)
         if probe is not None and (probe.interrupted or probe.message == "time limit reached"):
@@ -625,7 +638,7 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         res.params = fit_model.full_params(res.params)
         res.coeffs = fit_model.full_deviation(res.coeffs)
     timings["optimisation"] = time.perf_counter() - t
-    record = CorrespondenceRecord(res.fun, res.terms, n_handles, n_sub, ambiguity, occlusion)
+    record = CorrespondenceRecord(res.fun, res.terms, n_handles, n_sub, ambiguity, lookalike)
     refinement_terms = None
     if cfg.objective == "correspondence+render" and not res.interrupted:
         t = time.perf_counter()
@@ -648,15 +661,15 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
 OCCLUSION_PROBE_ITERATIONS = 60
 
 
-def _occlusion_mode(prob: FitProblem) -> dict:
-    """Whether the correspondence fit runs its occlusion probe: {mode, lookalike_share, applied}
-    (auto: when :func:`~md_classic.matching.occlusion.lookalike_share` of the reference frame
-    reaches LOOKALIKE_SHARE)."""
-    from ..matching.occlusion import LOOKALIKE_SHARE, lookalike_share
+def _lookalike_mode(prob: FitProblem) -> dict:
+    """Whether the correspondence fit handles look-alike parts: {mode, lookalike_share,
+    applied} (auto: when :func:`~md_classic.matching.lookalike.lookalike_share` of the reference
+    frame reaches LOOKALIKE_SHARE; the share is None unless auto computed it)."""
+    from ..matching.lookalike import LOOKALIKE_SHARE, lookalike_share
 
-    mode = prob.config.correspondence.occlusion
+    mode = prob.config.correspondence.lookalike
     share = None
-    if mode == "auto" and prob.tracks is None:
+    if mode == "auto":
         share = lookalike_share(prob.reference.vertex_features, prob.reference.visible_vertices,
                                 prob.built.model.rest_vertices)
     applied = mode == "on" or (share is not None and share >= LOOKALIKE_SHARE)
@@ -666,7 +679,7 @@ def _occlusion_mode(prob: FitProblem) -> dict:
 def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
                      rows, smooth_options):
     """A short fit, then the correspondence objective without the matches of the vertices its
-    pose shows in no feature pixel (in every view: :func:`~md_classic.matching.occlusion.drop_hidden`
+    pose shows in no feature pixel (in every view: :func:`~md_classic.matching.lookalike.drop_hidden`
     with the view's camera at feature resolution). Returns (the probe's OptimizeResult, the new
     objective, share of the first view's weighted matches dropped). rows: the fitted vertex
     subset (None: all).
@@ -676,9 +689,9 @@ def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, 
     probe: where half of a limb's matches sat on its look-alike, the probe put the limb between
     the two places, and a fit started there stays (CesiumMan realistic: 0.750 of static from
     the probe, 0.664 from the rest pose). Why feature resolution: at the video resolution the
-    gain is gone (0.741; md_classic.matching.occlusion).
+    gain is gone (0.741; md_classic.matching.lookalike).
     """
-    from ..matching.occlusion import drop_hidden
+    from ..matching.lookalike import drop_hidden
 
     cfg, w = prob.config, prob.config.weights
     robust, iters = smooth_options.schedule[0]

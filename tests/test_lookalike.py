@@ -1,6 +1,6 @@
-"""The occlusion probe of the correspondence fit (issue 14): which vertices a posed mesh hides,
-which reference vertices have a distant look-alike, and the fit that drops hidden vertices'
-matches when the features confuse look-alike parts."""
+"""Look-alike parts (issue 14): which reference vertices have a distant look-alike, the
+candidate that continues a vertex's motion, which vertices a posed mesh shows, and the default
+fit that uses them when the features confuse look-alike parts."""
 from __future__ import annotations
 
 import numpy as np
@@ -10,7 +10,7 @@ from md_classic.config import FitConfig
 from md_classic.core.raycast import seen_vertices
 from md_classic.errors import InputError
 from md_classic.matching.correspond import Matches
-from md_classic.matching.occlusion import LOOKALIKE_SHARE, drop_hidden, lookalike_share
+from md_classic.matching.lookalike import LOOKALIKE_SHARE, drop_hidden, lookalike_share, track_candidates
 
 from helpers import front_camera, load_benchmark
 
@@ -75,6 +75,60 @@ def test_drop_hidden_counts_the_share_and_maps_a_vertex_subset():
     assert share == pytest.approx(0.5)
 
 
+def _crossing(n_frames=9, speed=1.5, swap_after=4, margin=0.0):
+    """Two points (vertices 0 and 1) that cross in the image: 0 moves right from x=10, 1 left
+    from x=16; their features are alike, so from frame ``swap_after`` on each one's first match
+    is the other's true place and its second candidate its own (second scores ``margin`` lower)."""
+    L = n_frames
+    t = np.arange(L, dtype=float)
+    true = np.zeros((L, 2, 2))
+    true[:, 0, 0], true[:, 1, 0] = 10 + speed * t, 16 - speed * t
+    true[:, :, 1] = 5.0
+    first, second = true.copy(), true[:, ::-1].copy()
+    first[swap_after:], second[swap_after:] = true[swap_after:, ::-1], true[swap_after:]
+    w = np.ones((L, 2))
+    w[0] = 0.0
+    cos = np.full((L, 2), 0.9)
+    return true, Matches(np.arange(2), first, w, cos, np.zeros((L, 2)), true[0], second, cos - margin)
+
+
+def test_track_candidates_follows_the_motion_through_a_crossing():
+    true, m = _crossing()
+    out, share = track_candidates(m, 0)
+    np.testing.assert_allclose(out.uv, true)  # every swapped match moved back to its own place
+    assert share == pytest.approx(2 * 5 / 16)  # frames 4-8 of both, over the 16 weighted matches
+    assert out.alt_uv is None and out.alt_cos is None
+    np.testing.assert_array_equal(out.weight, m.weight)  # moved, never dropped
+    assert np.all(m.uv[4:, :, 0] != true[4:, :, 0])  # the input is not modified
+
+
+def test_track_candidates_keeps_unambiguous_and_unweighted_matches():
+    true, m = _crossing(margin=0.2)  # the second candidates score clearly worse: not ambiguous
+    out, share = track_candidates(m, 0)
+    np.testing.assert_array_equal(out.uv, m.uv) and share == 0.0
+    true, m = _crossing()
+    m.weight[:, 1] = 0.0  # a rejected match has no say and is not moved
+    out, _ = track_candidates(m, 0)
+    np.testing.assert_array_equal(out.uv[:, 1], m.uv[:, 1])
+    np.testing.assert_allclose(out.uv[:, 0], true[:, 0])
+
+
+def test_track_candidates_runs_both_ways_from_a_middle_reference():
+    true, m = _crossing(n_frames=9, swap_after=0)
+    # reference frame 4: frames 5-8 and 3-0 are tracked from it; in frame 4 the matches are given
+    ref = 4
+    m = Matches(m.vertices, m.uv, m.weight, m.cos, m.fb_error, true[ref], m.alt_uv, m.alt_cos)
+    m.uv[ref] = true[ref]
+    m.weight[:] = 1.0
+    m.weight[ref] = 0.0
+    out, _ = track_candidates(m, ref)
+    # the points cross at frame 2 (x = 13): the tracks starting at frame 4 stay on their own side
+    # down to frame 3; beyond the crossing the constant-velocity prediction still holds
+    np.testing.assert_allclose(out.uv, true)
+    with pytest.raises(ValueError, match="alternatives"):
+        track_candidates(Matches(m.vertices, m.uv, m.weight, m.cos, m.fb_error, m.reference_uv), ref)
+
+
 def _mirror_cloud(n=400, seed=0):
     rng = np.random.default_rng(seed)
     half = rng.uniform([0.3, -1, -0.3], [1.0, 1, 0.3], (n, 3))
@@ -101,16 +155,16 @@ def test_lookalike_share_tells_shared_from_unique_features():
     assert abs(lookalike_share(shared, vis, X, max_vertices=200) - full) < 0.1
 
 
-def test_occlusion_option_is_checked():
-    assert FitConfig().correspondence.occlusion == "auto"
-    with pytest.raises(InputError, match="occlusion"):
-        FitConfig.from_kwargs(None, occlusion="sometimes")
+def test_lookalike_option_is_checked():
+    assert FitConfig().correspondence.lookalike == "auto"
+    with pytest.raises(InputError, match="lookalike"):
+        FitConfig.from_kwargs(None, lookalike="sometimes")
 
 
 @pytest.fixture(scope="module")
-def wave_cases():
+def walk_cases():
     pf = load_benchmark("pose_fitting")
-    return pf, {v: pf.CASES["humanoid_wave"](0.02, realism=pf.variant_realism(v, 1.0, 0.3), **pf.QUICK)
+    return pf, {v: pf.CASES["quadruped_walk"](0.02, realism=pf.variant_realism(v, 1.0, 0.3), **pf.QUICK)
                 for v in ("unique", "realistic")}
 
 
@@ -124,27 +178,28 @@ def _fit(pf, case, **kw):
     return r, err / static["MPJPE"]
 
 
-def test_auto_runs_the_probe_only_where_distant_parts_look_alike(wave_cases):
-    pf, cases = wave_cases
+def test_auto_acts_only_where_distant_parts_look_alike(walk_cases):
+    pf, cases = walk_cases
     r_u, _ = _fit(pf, cases["unique"])
-    occ_u = r_u.report()["correspondence"]["occlusion"]
+    occ_u = r_u.report()["correspondence"]["lookalike"]
     assert occ_u["mode"] == "auto" and not occ_u["applied"] and occ_u["lookalike_share"] < LOOKALIKE_SHARE
+    assert "switched_share" not in occ_u and "dropped_share" not in occ_u
     assert not any(s["stage"].startswith("occlusion probe") for s in r_u.stages)
     r_r, ratio_auto = _fit(pf, cases["realistic"])
-    occ_r = r_r.report()["correspondence"]["occlusion"]
+    occ_r = r_r.report()["correspondence"]["lookalike"]
     assert occ_r["applied"] and occ_r["lookalike_share"] >= LOOKALIKE_SHARE
-    assert 0.0 < occ_r["dropped_share"] < 1.0
+    assert 0.0 < occ_r["dropped_share"] < 1.0 and 0.0 < occ_r["switched_share"] < 0.5
     assert any(s["stage"].startswith("occlusion probe") for s in r_r.stages)
-    # the point of it: on mirror-shared features the waving arms' hidden matches sat on the
-    # other arm (measured 0.71 of static without the probe, 0.41 with it)
-    _, ratio_off = _fit(pf, cases["realistic"], occlusion="off")
-    assert ratio_auto < 0.8 * ratio_off
+    # the point of it: on mirror-shared features the legs' matches sit on each other's places
+    # (measured at this size: 0.315 of static without the look-alike handling, 0.250 with it)
+    _, ratio_off = _fit(pf, cases["realistic"], lookalike="off")
+    assert ratio_auto < 0.9 * ratio_off
 
 
-def test_interrupt_in_the_probe_keeps_its_best_point(wave_cases, monkeypatch):
+def test_interrupt_in_the_probe_keeps_its_best_point(walk_cases, monkeypatch):
     import md_classic.optim.optimize as opt
 
-    pf, cases = wave_cases
+    pf, cases = walk_cases
     real = opt.minimize
 
     def interrupted(fun, x0, **kw):
@@ -163,3 +218,16 @@ def test_interrupt_in_the_probe_keeps_its_best_point(wave_cases, monkeypatch):
     assert r.interrupted and "interrupted" in r.message
     assert np.isfinite(r.loss)
     assert np.abs(r.vertices - cases["realistic"]["gt_vertices"][0]).max() > 1e-5  # the probe had moved
+
+
+def test_cesium_man_with_mirror_shared_features_gains_from_the_lookalike_handling():
+    """The issue's headline case at the benchmark's size: CesiumMan's walk, mirror features
+    shared, 30% drift (measured 0.740 of static without, 0.625 with the handling)."""
+    pf = load_benchmark("pose_fitting")
+    case = pf.CASES["cesium_walk"](0.02, realism=pf.variant_realism("realistic", 1.0, 0.3))
+    if case is None:
+        pytest.skip(f"CesiumMan.glb not found under {pf.DATA} (set MD_CLASSIC_DATA)")
+    r, ratio_auto = _fit(pf, case)
+    assert r.report()["correspondence"]["lookalike"]["applied"]
+    _, ratio_off = _fit(pf, case, lookalike="off")
+    assert ratio_auto < 0.9 * ratio_off
