@@ -385,7 +385,7 @@ def _git_commit() -> str:
         return "unknown"
 
 
-REALISM_ROWS = (("md_before", "default before issue 14"), ("md_default", "default"),
+REALISM_ROWS = (("md_before", "default, --lookalike off"), ("md_default", "default"),
                 ("md_ambiguity", "ambiguity candidates (opt-in)"),
                 ("md_reference", "reference objective"), ("torch_published", "published (torch)"))
 
@@ -478,6 +478,45 @@ def results_from_log(path) -> list[dict]:
     return out
 
 
+def _key(r):
+    return r["case"], r["noise"], r.get("variant", "unique"), r["row"]
+
+
+def write_realism_docs(results, stem: str, how: str, share: float, drift: float) -> None:
+    """docs/<stem>.{json,md}: the rows, their realistic-features table and the quality verdict,
+    dated, with the commit and ``how`` (the command or commands behind the rows)."""
+    import datetime
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    with open(docs / f"{stem}.json", "w") as fh:
+        json.dump(results, fh, indent=2)
+    with open(docs / f"{stem}.md", "w") as fh:
+        fh.write(f"# Pose fitting on realistic features\n\n{datetime.date.today().isoformat()}, commit "
+                 f"{_git_commit()}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
+                 f"generator's unique features; realistic = mirror sharing {share}, drift {drift}; coarse, "
+                 f"dropout, turn = realistic plus that.\n\n{realism_table(results)}\n\n```\n"
+                 f"{quality_verdict(results)}\n```\n")
+    print(f"wrote {docs / stem}.md")
+
+
+def merge_runs(paths, share: float, drift: float) -> list[dict]:
+    """The rows of several results JSONs (later files replace earlier rows with the same key),
+    printed as the realistic-features table and written to docs/realistic_features.{json,md}."""
+    merged = {}
+    for p in paths:
+        with open(p) as fh:
+            for r in json.load(fh):
+                merged[_key(r)] = r
+    results = list(merged.values())
+    print(realism_table(results))
+    print(quality_verdict(results))
+    write_realism_docs(results, "realistic_features",
+                       "rows merged by `python benchmarks/pose_fitting.py --merge " + ",".join(
+                           os.path.basename(p) for p in paths) + "` from the runs' JSON files "
+                       "(fit errors are deterministic; times come from different runs)", share, drift)
+    return results
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(CASES))
@@ -515,10 +554,14 @@ def main(argv=None):
                     help="extra keyword arguments of the default fit as JSON (e.g. '{\"match_search\": \"exact\"}')")
     ap.add_argument("--before-kw", default=None,
                     help="also run the default fit with these keyword arguments (JSON) as row md_before, e.g. "
-                         "'{\"ambiguity\": \"off\"}' for the fit before the ambiguity handling")
+                         "'{\"lookalike\": \"off\"}' for the fit without its look-alike handling")
     ap.add_argument("--ambiguity-row", default=None,
                     help="also run the default fit with fit(ambiguity=THIS) (candidates, tracked, parts) as row "
                          "md_ambiguity (md_classic.optim.ambiguity)")
+    ap.add_argument("--merge", default=None,
+                    help="comma-separated results JSONs of earlier runs (later ones replace the same case, noise, "
+                         "variant and row): print their realistic-features table and the quality verdict, and "
+                         "write docs/realistic_features.{json,md}")
     ap.add_argument("--update", action="store_true",
                     help="merge into the existing --out JSON, replacing the rows run now")
     args = ap.parse_args(argv)
@@ -526,6 +569,8 @@ def main(argv=None):
         res = results_from_log(args.from_log)
         print(realism_table(res))
         return res
+    if args.merge:
+        return merge_runs(args.merge.split(","), args.share, args.drift)
     if args.markdown:
         with open(args.markdown) as fh:
             print(markdown_table(json.load(fh)))

@@ -387,7 +387,7 @@ class CorrespondenceConfig(_Group):
                             choices=AMBIGUITY_MODES, applies=_is_correspondence)
     lookalike: str = option("auto", "where distant parts look alike (mirror limbs): ambiguous matches take the "
                                     "candidate that continues the vertex's motion, and a first fit's pose drops "
-                                    "the matches of vertices it shows in no feature pixel; auto: when 10% of the "
+                                    "the matches of vertices it shows in no feature pixel; auto: when 14% of the "
                                     "reference vertices have a distant look-alike, on, off",
                             choices=LOOKALIKE_MODES, applies=_is_correspondence)
     fit_vertices: int | None = option(None, "correspondence fit over at most N vertices spread by farthest-point "

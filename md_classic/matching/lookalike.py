@@ -35,9 +35,10 @@ from .correspond import Matches
 
 # A reference vertex has a look-alike when some visible vertex farther than LOOKALIKE_DISTANCE x
 # the rest mesh's bounding-box diagonal has a feature within LOOKALIKE_MARGIN (cosine) of its
-# own. Measured share of such vertices (16-frame benchmark cases, 88x160, noise 0.02): unique
-# features 0.00-0.04; mirror-shared features 0.26-0.51 on CesiumMan, the procedural humanoid and
-# quadruped and the tube (the creature's mirror parts are not both in view: 0.00).
+# own. Measured share of such vertices (the 8 benchmark cases, 88x160, noise 0.02): unique
+# features 0.00-0.05, except the bunny's 0.10 (its smooth field spans few cycles over the small
+# normalised bunny); mirror-shared features 0.26-0.63, 0.17-0.62 at 1/16 of the video
+# resolution (the creature's mirror parts are not both in view: 0.00 in every variant).
 LOOKALIKE_DISTANCE = 0.1
 LOOKALIKE_MARGIN = 0.05
 # Second candidates (match_vertices(alternatives=CANDIDATE_RADIUS)): at least this many feature
@@ -47,13 +48,15 @@ CANDIDATE_MARGIN = 0.05
 # A second candidate replaces the first only when it lies nearer than this fraction of the
 # first's distance to the predicted position (CesiumMan realistic: 0.5 -> 0.625, 0.8 -> 0.637).
 SWITCH_RATIO = 0.5
-# The look-alike handling runs when at least this share of the reference vertices has a look-alike: in the
-# wide gap between the two groups above. Without look-alikes an unseen vertex's match is weak or
-# rejected already, and the probe mostly thins the matches: measured with unique features it
+# The look-alike handling runs when at least this share of the reference vertices has a
+# look-alike: between the two groups above (largest unique 0.10, smallest shared 0.17).
+# Without look-alikes an unseen vertex's match is weak or rejected already, and the probe
+# mostly thins the matches: measured with unique features it
 # helps some cases and costs others (humanoid walk 0.163 -> 0.123, quadruped 0.132 -> 0.156,
 # jump 0.321 -> 0.347 of static), so it stays off there.
-LOOKALIKE_SHARE = 0.1
-MAX_LOOKALIKE_VERTICES = 1000  # vertices whose look-alikes are searched (each against every visible one)
+LOOKALIKE_SHARE = 0.14
+MAX_LOOKALIKE_VERTICES = 500  # vertices whose look-alikes are searched, each against every visible one
+# (the share's sampling error is below 0.03 at 2 sigma)
 
 
 def lookalike_share(vertex_features: np.ndarray, visible: np.ndarray, rest_vertices: np.ndarray,

@@ -8,8 +8,9 @@ were more than 3 feature pixels off; where such a wrong match had a second candi
 good (cosine within 0.05), that candidate was the right place 89% of the time; 69% of the
 matches the check rejected were right.
 
-What this module provides (opt-in: ``fit(..., ambiguity=...)``; the default fit is unchanged
-because none of these beat it on CesiumMan, see below):
+What this module provides (opt-in: ``fit(..., ambiguity=...)``; none of these beat the plain
+first matches on CesiumMan, see below; the default fit's own handling of look-alike parts,
+tracked candidates and an occlusion probe, is md_classic.matching.lookalike):
 
 * :func:`candidate_pairs` - per (frame, vertex) the first match and, where a second peak of the
   score map (at least ``ALT_RADIUS`` pixels away, :func:`~md_classic.matching.correspond.match_vertices`
