@@ -478,6 +478,27 @@ def results_from_log(path) -> list[dict]:
     return out
 
 
+def readme_table(results) -> str:
+    """The README's table: per case, the realistic rows (mirror sharing + drift) first, then the
+    unique-feature rows, for the default fit, the reference objective and the published
+    optimiser (MPJPE or PVE over the static first frame's)."""
+    by = {}
+    for r in results:
+        by.setdefault((r["case"], r.get("variant", "unique")), {})[r["row"]] = r["ratio"]
+    rows = ("md_default", "md_reference", "torch_published")
+
+    def cell(case, variant):
+        got = by.get((case, variant), {})
+        return " | ".join(f"{got[k]:.2f}" if k in got else "—" for k in rows)
+
+    lines = ["| case | realistic: default | realistic: `--objective reference` | realistic: published (torch) "
+             "| unique: default | unique: `--objective reference` | unique: published (torch) |",
+             "|---|---|---|---|---|---|---|"]
+    for case in dict.fromkeys(c for c, _ in by):
+        lines.append(f"| {case} | {cell(case, 'realistic')} | {cell(case, 'unique')} |")
+    return "\n".join(lines)
+
+
 def _key(r):
     return r["case"], r["noise"], r.get("variant", "unique"), r["row"]
 
@@ -558,6 +579,7 @@ def main(argv=None):
     ap.add_argument("--ambiguity-row", default=None,
                     help="also run the default fit with fit(ambiguity=THIS) (candidates, tracked, parts) as row "
                          "md_ambiguity (md_classic.optim.ambiguity)")
+    ap.add_argument("--readme-table", default=None, help="print the README's table of a realistic-features JSON")
     ap.add_argument("--merge", default=None,
                     help="comma-separated results JSONs of earlier runs (later ones replace the same case, noise, "
                          "variant and row): print their realistic-features table and the quality verdict, and "
@@ -569,6 +591,10 @@ def main(argv=None):
         res = results_from_log(args.from_log)
         print(realism_table(res))
         return res
+    if args.readme_table:
+        with open(args.readme_table) as fh:
+            print(readme_table(json.load(fh)))
+        return None
     if args.merge:
         return merge_runs(args.merge.split(","), args.share, args.drift)
     if args.markdown:

@@ -231,3 +231,32 @@ def test_cesium_man_with_mirror_shared_features_gains_from_the_lookalike_handlin
     assert r.report()["correspondence"]["lookalike"]["applied"]
     _, ratio_off = _fit(pf, case, lookalike="off")
     assert ratio_auto < 0.9 * ratio_off
+
+
+def test_the_refit_is_discarded_where_the_probe_renders_better(walk_cases, monkeypatch):
+    """The check behind the re-fit: where the exact render objective prefers the probe (its
+    pose, not the look-alikes, was wrong), the probe continues on all the tracked matches."""
+    import md_classic.pipeline.fit as fit_module
+
+    pf, cases = walk_cases
+    calls = []
+
+    def render_objective(prob, fit_model, params):
+        calls.append(params)
+        return 1.0 if len(calls) == 1 else 2.0  # the probe first: it scores better
+
+    monkeypatch.setattr(fit_module, "_render_objective", render_objective)
+    r, _ = _fit(pf, cases["realistic"])
+    rec = r.report()["correspondence"]["lookalike"]
+    assert len(calls) == 2 and rec["kept"] == "tracked"
+    assert rec["render_objective"] == {"probe": 1.0, "refit": 2.0}
+    names = [s["stage"] for s in r.stages]
+    assert any(n.startswith("occlusion probe") for n in names)
+    assert any(n.startswith("re-fit (discarded)") for n in names)
+    assert names[-1].startswith("tracked fit")
+    # and the other way round: the re-fit kept, its stages last
+    calls.clear()
+    monkeypatch.setattr(fit_module, "_render_objective", lambda prob, m, p: calls.append(p) or float(2 - len(calls)))
+    r, _ = _fit(pf, cases["realistic"])
+    assert r.report()["correspondence"]["lookalike"]["kept"] == "refit"
+    assert not any(s["stage"].startswith(("re-fit (discarded)", "tracked fit")) for s in r.stages)

@@ -608,21 +608,12 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         corr = CorrespondenceObjective(obj_model, prob.camera, obj_matches, corr_weights, match_weight=w.match,
                                        isometry_weight=w.isometry, acceleration_weight=w.acceleration,
                                        acceleration_groups=RIG_ACCELERATION_GROUPS, views=view_pairs)
-        probe = None
         lookalike = prob.lookalike
         if lookalike is not None and lookalike["applied"]:
-            probe, corr, lookalike["dropped_share"] = _occlusion_probe(
-                prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
-                rows if n_sub is not None else None, smooth_options)
-        if probe is not None and (probe.interrupted or probe.message == "time limit reached"):
-            res = probe  # Ctrl-C or the time limit in the probe: its best point is the best result so far
+            res = _lookalike_fit(prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
+                                 rows if n_sub is not None else None, smooth_options, deadline)
         else:
-            res = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
-                                  progress=cfg.output.progress)
-            if probe is not None:  # one record: the probe's stages first
-                res.stages = [dict(st, stage="occlusion probe: " + st["stage"]) for st in probe.stages] + res.stages
-                res.history = probe.history + res.history
-                res.n_evaluations += probe.n_evaluations
+            res = minimize_smooth(corr, basis, smooth_options, progress=cfg.output.progress)
     else:  # experimental (issue 14): second candidate matches where the features are ambiguous
         from ..optim import ambiguity as amb
 
@@ -711,6 +702,61 @@ def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, 
                                    isometry_weight=w.isometry, acceleration_weight=w.acceleration,
                                    acceleration_groups=RIG_ACCELERATION_GROUPS, views=views)
     return probe, corr, dropped
+
+
+def _render_objective(prob: FitProblem, fit_model, params: np.ndarray) -> float:
+    """The exact reference (render) objective of a fit in ``fit_model``'s parameters [L, P]."""
+    to_full = getattr(fit_model, "full_params", None)
+    return float(prob.objective.value(to_full(params) if to_full is not None else params)[0])
+
+
+def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
+                   rows, smooth_options, deadline):
+    """The correspondence fit where distant parts look alike (``prob.lookalike`` applied; the
+    matches are already tracked, :func:`match`): the occlusion probe, the re-fit without the
+    matches of the vertices the probe's pose shows in no feature pixel, and a check of the
+    re-fit against the probe on the exact render objective. Where the probe scores better (its
+    pose, not the look-alikes, was wrong: an abrupt turn, fast parts at coarse resolution), the
+    re-fit is discarded and the probe continues on all the tracked matches. Returns the
+    OptimizeResult; ``prob.lookalike`` records dropped_share, the two render objectives and
+    which fit was kept.
+
+    Measured (MPJPE or PVE / static, full size; docs/issue14_realistic_features.md): the re-fit
+    alone turned the coarse tube from 0.30 into 0.68 and the turning quadruped from 0.42 into
+    0.66; with the check 0.30 and 0.43, while CesiumMan (0.625) and the other realistic cases
+    keep the re-fit. The check costs two evaluations of the render objective; the fallback a
+    whole fit, only where it is taken.
+    """
+    cfg, record = prob.config, prob.lookalike
+    progress = cfg.output.progress
+    probe, refit_obj, record["dropped_share"] = _occlusion_probe(
+        prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis, rows, smooth_options)
+    if probe.interrupted or probe.message == "time limit reached":
+        return probe  # its best point is the best result so far
+    refit = minimize_smooth(refit_obj, basis, replace(smooth_options, time_limit=_remaining(deadline)),
+                            progress=progress)
+    probe_stages = [dict(st, stage="occlusion probe: " + st["stage"]) for st in probe.stages]
+    record["kept"] = "refit"
+    if not (refit.interrupted or refit.message == "time limit reached"):
+        try:
+            record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params),
+                                          "refit": _render_objective(prob, fit_model, refit.params)}
+        except KeyboardInterrupt:  # between two fits: keep the re-fit
+            refit.interrupted, refit.message = True, "interrupted; best result so far kept"
+    if "render_objective" in record and record["render_objective"]["probe"] <= record["render_objective"]["refit"]:
+        _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe: continuing the probe")
+        cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
+                               progress=progress, start=probe.coeffs)
+        cont.stages = (probe_stages + [dict(st, stage="re-fit (discarded): " + st["stage"]) for st in refit.stages]
+                       + [dict(st, stage="tracked fit: " + st["stage"]) for st in cont.stages])
+        cont.history = probe.history + refit.history + cont.history
+        cont.n_evaluations += probe.n_evaluations + refit.n_evaluations
+        record["kept"] = "tracked"
+        return cont
+    refit.stages = probe_stages + refit.stages
+    refit.history = probe.history + refit.history
+    refit.n_evaluations += probe.n_evaluations
+    return refit
 
 
 def _run_reference(prob: FitProblem, basis, deadline):
