@@ -39,3 +39,22 @@ def test_shuffled_frames_are_flagged(case):
     feats[[3, 13]] = case.features[[13, 3]]
     q = _fit(case, feats).extra["quality"]
     assert {3, 13} & set(q["flagged"]), q["frames"]
+
+
+def test_a_part_that_vanishes_from_the_features_is_flagged_in_those_frames():
+    """The issue-14 dropout variant: a limb fades into the background in frames 5-9 (gone in
+    6-8); the frames where the limb's features are gone carry the flag, the unique-feature fit
+    of the same motion none."""
+    from helpers import load_benchmark
+
+    pf = load_benchmark("pose_fitting")
+    flag = "part of the object does not match the video"
+    lost = {}
+    for v in ("unique", "dropout"):
+        case = pf.CASES["humanoid_walk"](0.02, realism=pf.variant_realism(v, 1.0, 0.3))
+        r = fit(case["mesh"], case["camera"], case["features"], model="skin", progress=False)
+        frames = r.extra["quality"]["frames"]
+        lost[v] = {f["frame"] for f in frames if flag in f["flags"]}
+        assert all(0.0 <= f["lost_share"] <= 1.0 for f in frames)
+    assert lost["unique"] == set()
+    assert lost["dropout"] <= set(range(5, 10)) and len(lost["dropout"] & {6, 7, 8}) >= 2

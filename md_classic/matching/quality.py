@@ -102,9 +102,9 @@ def interpenetration(frames: np.ndarray, faces: np.ndarray, n_points: int = 1500
     return out
 
 
-def fitted_cosine(fit_vertices: np.ndarray, rows: np.ndarray, vertex_features: np.ndarray, features,
-                  camera: Camera) -> np.ndarray:
-    """[L] mean cosine between the reference features of the vertices ``rows`` [n]
+def fitted_cosines(fit_vertices: np.ndarray, rows: np.ndarray, vertex_features: np.ndarray, features,
+                   camera: Camera) -> np.ndarray:
+    """[L, n] cosine between the reference features of the vertices ``rows`` [n]
     (``vertex_features`` [N, A]) and the video's features bilinearly sampled at their fitted
     projections (``fit_vertices`` [L, N, 3], ``camera`` at feature resolution, ``features``
     [L, A, h, w], normalised per pixel here); a projection outside the image counts 0."""
@@ -113,7 +113,7 @@ def fitted_cosine(fit_vertices: np.ndarray, rows: np.ndarray, vertex_features: n
     L, A, h, w = features.shape
     a = np.asarray(vertex_features, np.float32)[rows]
     a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
-    out = np.zeros(L)
+    out = np.zeros((L, len(rows)))
     for l in range(L):
         uv, _ = project(fit_vertices[l, rows], camera)
         Wb = bilinear_weights(uv - 0.5, (h, w)).tocsc()
@@ -122,8 +122,14 @@ def fitted_cosine(fit_vertices: np.ndarray, rows: np.ndarray, vertex_features: n
         X /= np.maximum(np.linalg.norm(X, axis=1, keepdims=True), 1e-12)
         t = np.asarray(Wb[:, cols] @ X)
         c = np.sum(t * a, axis=1) / np.maximum(np.linalg.norm(t, axis=1), 1e-12)
-        out[l] = float(np.mean(np.where(np.linalg.norm(t, axis=1) > 0, c, 0.0)))
+        out[l] = np.where(np.linalg.norm(t, axis=1) > 0, c, 0.0)
     return out
+
+
+def fitted_cosine(fit_vertices: np.ndarray, rows: np.ndarray, vertex_features: np.ndarray, features,
+                  camera: Camera) -> np.ndarray:
+    """[L] the mean over the vertices of :func:`fitted_cosines`."""
+    return fitted_cosines(fit_vertices, rows, vertex_features, features, camera).mean(axis=1)
 
 
 def body_rotation_steps(fit_vertices: np.ndarray) -> np.ndarray:
@@ -142,7 +148,8 @@ def body_rotation_steps(fit_vertices: np.ndarray) -> np.ndarray:
 
 def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, matches, vertex_features,
                  features, camera: Camera, reference_frame: int, *, max_penetration: float = 0.02,
-                 min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0) -> dict:
+                 min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0, lost_cosine: float = 0.5,
+                 max_lost_rise: float = 0.06) -> dict:
     """Add the plausibility signals to a :func:`frame_quality` record (in place, returned).
 
     Per frame: ``interpenetration`` (:func:`interpenetration`, above the reference frame's),
@@ -151,21 +158,29 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     reference's by ``max_penetration`` ("the fitted mesh penetrates itself"), its fitted
     cosine falls below ``min_cosine_ratio`` of the reference frame's neighbours' median
     ("features at the fitted vertices disagree", e.g. a turned body), or the body turns more
-    than ``max_turn_deg`` within one frame. ``risk`` (higher = worse, no ground truth):
+    than ``max_turn_deg`` within one frame, or the share of matched vertices whose fitted cosine
+    is below ``lost_cosine`` rises more than ``max_lost_rise`` above its median over the clip
+    ("part of the object does not match the video": a part that vanished from the features, as
+    in the issue-14 dropout variant, where it rises by 0.07-0.12 against at most 0.02 in the
+    other frames of the procedural rigs). ``risk`` (higher = worse, no ground truth):
     ``1 - score`` plus the mean excess interpenetration (x10) and the mean fitted-cosine loss;
     ``score`` is multiplied by ``1 - risk``'s plausibility part.
     """
     pen = interpenetration(fit_vertices, faces)
     pen = np.maximum(pen - pen[reference_frame], 0.0)
-    fc = fitted_cosine(fit_vertices, matches.vertices, vertex_features, features, camera)
+    fcv = fitted_cosines(fit_vertices, matches.vertices, vertex_features, features, camera)
+    fc = fcv.mean(axis=1)
+    lost = (fcv < lost_cosine).mean(axis=1) if fcv.shape[1] else np.zeros(len(fc))
     others = [l for l in range(len(fc)) if l != reference_frame]
     fc_ref = float(np.median(fc[others])) if others else 1.0
     fc_top = float(np.quantile(fc[others], 0.9)) if others else 1.0
     turn = np.degrees(body_rotation_steps(fit_vertices))
+    lost_ref = float(np.median(lost[others])) if others else 0.0
     for l, rec in enumerate(quality["frames"]):
         rec["interpenetration"] = float(pen[l])
         rec["fitted_cosine"] = float(fc[l])
         rec["turn_deg"] = float(turn[l])
+        rec["lost_share"] = float(lost[l])
         if l == reference_frame:
             continue
         if pen[l] > max_penetration:
@@ -174,6 +189,8 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
             rec["flags"].append("features at the fitted vertices disagree with the video")
         if turn[l] > max_turn_deg:
             rec["flags"].append("the body turns abruptly")
+        if lost[l] - lost_ref > max_lost_rise:
+            rec["flags"].append("part of the object does not match the video")
         if rec["flags"] and l not in quality["flagged"]:
             quality["flagged"].append(l)
     quality["flagged"].sort()
