@@ -443,7 +443,9 @@ def quality_verdict(results) -> str:
     true error: Spearman correlation between ``quality_risk`` and the MPJPE/PVE ratio over every
     fit row that has one (positive = riskier fits are worse), and which variants' fits were
     flagged."""
-    rows = [r for r in results if r.get("quality_risk") is not None and np.isfinite(r.get("ratio", np.nan))]
+    # md_correspondence is md_default under its objective's name (the same fit): counted once
+    rows = [r for r in results if r.get("quality_risk") is not None and np.isfinite(r.get("ratio", np.nan))
+            and r["row"] != "md_correspondence"]
     if not rows:
         return "quality signal: no fit with a quality record"
     rho = _spearman([r["quality_risk"] for r in rows], [r["ratio"] for r in rows])
