@@ -505,9 +505,10 @@ def _key(r):
     return r["case"], r["noise"], r.get("variant", "unique"), r["row"]
 
 
-def write_realism_docs(results, stem: str, how: str, share: float, drift: float) -> None:
-    """docs/<stem>.{json,md}: the rows, their realistic-features table and the quality verdict,
-    dated, with the commit and ``how`` (the command or commands behind the rows)."""
+def write_realism_docs(results, stem: str, how: str, share: float, drift: float, verdict_rows=None) -> None:
+    """docs/<stem>.{json,md}: the rows, their realistic-features table and the quality verdict
+    (over ``verdict_rows``, default all), dated, with the commit and ``how`` (the command or
+    commands behind the rows)."""
     import datetime
 
     docs = Path(__file__).resolve().parents[1] / "docs"
@@ -518,7 +519,7 @@ def write_realism_docs(results, stem: str, how: str, share: float, drift: float)
                  f"{_git_commit()}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
                  f"generator's unique features; realistic = mirror sharing {share}, drift {drift}; coarse, "
                  f"dropout, turn = realistic plus that.\n\n{realism_table(results)}\n\n```\n"
-                 f"{quality_verdict(results)}\n```\n")
+                 f"{quality_verdict(results if verdict_rows is None else verdict_rows)}\n```\n")
     print(f"wrote {docs / stem}.md")
 
 
@@ -531,12 +532,16 @@ def merge_runs(paths, share: float, drift: float) -> list[dict]:
             for r in json.load(fh):
                 merged[_key(r)] = r
     results = list(merged.values())
+    with open(paths[-1]) as fh:
+        last = json.load(fh)  # the quality verdict: over the newest run's fits only (one code version)
     print(realism_table(results))
-    print(quality_verdict(results))
+    print(quality_verdict(last))
     write_realism_docs(results, "realistic_features",
                        "rows merged by `python benchmarks/pose_fitting.py --merge " + ",".join(
                            os.path.basename(p) for p in paths) + "` from the runs' JSON files "
-                       "(fit errors are deterministic; times come from different runs)", share, drift)
+                       "(fit errors are deterministic; times come from different runs; the quality verdict "
+                       f"is over the fits of the last file, {os.path.basename(paths[-1])})", share, drift,
+                       verdict_rows=last)
     return results
 
 
