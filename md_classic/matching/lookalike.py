@@ -51,9 +51,9 @@ SWITCH_RATIO = 0.5
 # The look-alike handling runs when at least this share of the reference vertices has a
 # look-alike: between the two groups above (largest unique 0.10, smallest shared 0.17).
 # Without look-alikes an unseen vertex's match is weak or rejected already, and the probe
-# mostly thins the matches: measured with unique features it
-# helps some cases and costs others (humanoid walk 0.163 -> 0.123, quadruped 0.132 -> 0.156,
-# jump 0.321 -> 0.347 of static), so it stays off there.
+# mostly thins the matches: measured with unique features it helps some cases and costs others
+# (humanoid walk 0.163 -> 0.123, quadruped 0.132 -> 0.156, jump 0.321 -> 0.347 of static), so
+# it stays off there.
 LOOKALIKE_SHARE = 0.14
 MAX_LOOKALIKE_VERTICES = 500  # vertices whose look-alikes are searched, each against every visible one
 # (the share's sampling error is below 0.03 at 2 sigma)
