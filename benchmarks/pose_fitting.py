@@ -505,15 +505,17 @@ def _key(r):
     return r["case"], r["noise"], r.get("variant", "unique"), r["row"]
 
 
-def write_realism_docs(results, stem: str, how: str, share: float, drift: float, verdict_rows=None) -> None:
+def write_realism_docs(results, stem: str, how: str, share: float, drift: float, verdict_rows=None,
+                       json_too: bool = True) -> None:
     """docs/<stem>.{json,md}: the rows, their realistic-features table and the quality verdict
     (over ``verdict_rows``, default all), dated, with the commit and ``how`` (the command or
     commands behind the rows)."""
     import datetime
 
     docs = Path(__file__).resolve().parents[1] / "docs"
-    with open(docs / f"{stem}.json", "w") as fh:
-        json.dump(results, fh, indent=2)
+    if json_too:
+        with open(docs / f"{stem}.json", "w") as fh:
+            json.dump(results, fh, indent=2)
     with open(docs / f"{stem}.md", "w") as fh:
         fh.write(f"# Pose fitting on realistic features\n\n{datetime.date.today().isoformat()}, commit "
                  f"{_git_commit()}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
@@ -694,20 +696,11 @@ def main(argv=None):
         os.remove(args.out + ".partial")
     print(f"wrote {args.out}")
     if realism_mode:
-        table = realism_table(results)
-        verdict = quality_verdict(results)
-        print(table)
-        print(verdict)
-        if docs_out is not None:
-            import datetime
-
-            with open(str(docs_out) + ".md", "w") as fh:
-                fh.write(f"# Pose fitting on realistic features\n\n{datetime.date.today().isoformat()}, commit "
-                         f"{_git_commit()}, `python benchmarks/pose_fitting.py {' '.join(argv or sys.argv[1:])}`"
-                         f"\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the generator's "
-                         f"unique features; realistic = mirror sharing {args.share}, drift {args.drift}; coarse, "
-                         f"dropout, turn = realistic plus that.\n\n{table}\n\n```\n{verdict}\n```\n")
-            print(f"wrote {docs_out}.md")
+        print(realism_table(results))
+        print(quality_verdict(results))
+        if docs_out is not None:  # its JSON is args.out, written above
+            command = f"`python benchmarks/pose_fitting.py {' '.join(argv or sys.argv[1:])}`"
+            write_realism_docs(results, docs_out.name, command, args.share, args.drift, json_too=False)
     else:
         table = markdown_table(results)
         print(table)

@@ -107,3 +107,24 @@ def unwritable_dir(tmp_path):
         return Path("/sys")
     os.rmdir("/sys/md_classic_probe")
     pytest.skip("no unwritable folder available to this user (root, writable /sys)")
+
+
+def interrupt_smooth_fit_after(monkeypatch, n_evaluations: int) -> None:
+    """Ctrl-C inside the smooth L-BFGS: scipy's minimize, as md_classic.optim.optimize calls it,
+    raises KeyboardInterrupt at the ``n_evaluations``-th objective evaluation of each solve."""
+    import md_classic.optim.optimize as opt
+
+    real = opt.minimize
+
+    def interrupted(fun, x0, **kw):
+        count = {"k": 0}
+
+        def f(x):
+            count["k"] += 1
+            if count["k"] == n_evaluations:
+                raise KeyboardInterrupt
+            return fun(x)
+
+        return real(f, x0, **kw)
+
+    monkeypatch.setattr(opt, "minimize", interrupted)

@@ -84,22 +84,9 @@ def test_interrupt_keeps_best(case, monkeypatch):
 
 def test_interrupt_keeps_best_in_correspondence_fit(case, monkeypatch):
     """Ctrl-C inside the smooth L-BFGS returns the best point evaluated so far."""
-    import md_classic.optim.optimize as opt
+    from helpers import interrupt_smooth_fit_after
 
-    real = opt.minimize
-
-    def interrupted(fun, x0, **kw):
-        n = {"k": 0}
-
-        def f(x):
-            n["k"] += 1
-            if n["k"] == 25:
-                raise KeyboardInterrupt
-            return fun(x)
-
-        return real(f, x0, **kw)
-
-    monkeypatch.setattr(opt, "minimize", interrupted)
+    interrupt_smooth_fit_after(monkeypatch, 25)
     r = fit((case.vertices, case.faces), case.camera, case.features, progress=False)
     assert r.interrupted and "interrupted" in r.message
     assert np.isfinite(r.extra["correspondence_loss"]) and np.isfinite(r.loss)

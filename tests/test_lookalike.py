@@ -197,23 +197,10 @@ def test_auto_acts_only_where_distant_parts_look_alike(walk_cases):
 
 
 def test_interrupt_in_the_probe_keeps_its_best_point(walk_cases, monkeypatch):
-    import md_classic.optim.optimize as opt
+    from helpers import interrupt_smooth_fit_after
 
     pf, cases = walk_cases
-    real = opt.minimize
-
-    def interrupted(fun, x0, **kw):
-        n = {"k": 0}
-
-        def f(x):
-            n["k"] += 1
-            if n["k"] == 10:
-                raise KeyboardInterrupt
-            return fun(x)
-
-        return real(f, x0, **kw)
-
-    monkeypatch.setattr(opt, "minimize", interrupted)
+    interrupt_smooth_fit_after(monkeypatch, 10)
     r, _ = _fit(pf, cases["realistic"])
     assert r.interrupted and "interrupted" in r.message
     assert np.isfinite(r.loss)

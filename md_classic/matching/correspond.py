@@ -62,6 +62,13 @@ class Matches:
                        None if self.alt_uv is None else self.alt_uv[:, keep],
                        None if self.alt_cos is None else self.alt_cos[:, keep])
 
+    def ambiguous(self, margin: float) -> np.ndarray:
+        """[L, n] bool: where the second candidate (``alt_cos``, needs alternatives) scores within
+        ``margin`` (cosine) of the first match: two places look alike."""
+        if self.alt_uv is None or self.alt_cos is None:
+            raise ValueError("ambiguity needs matches with alternatives (match_vertices(alternatives=...))")
+        return np.isfinite(self.alt_cos) & (self.alt_cos >= self.cos - float(margin))
+
     def seen_only(self, seen: np.ndarray) -> "Matches":
         """These matches with the weight of every (frame, vertex) the pose does not show set to 0.
 

@@ -86,10 +86,12 @@ def lookalike_share(vertex_features: np.ndarray, visible: np.ndarray, rest_verti
     radius = float(distance) * float(np.linalg.norm(X.max(0) - X.min(0)))
     Xq, X = X[query], X[idx]
     best = np.full(len(query), -np.inf)
-    for s in range(0, len(query), 256):  # [256, n] blocks: bounded memory on any mesh
-        e = min(s + 256, len(query))
+    sq, sq_q = np.sum(X * X, axis=1), np.sum(Xq * Xq, axis=1)
+    block = max(1, min(256, 4_000_000 // len(idx)))  # [block, n] temporaries: ~32 MB on any mesh
+    for s in range(0, len(query), block):
+        e = min(s + block, len(query))
         cos = fq[s:e] @ f.T
-        far = np.sum((Xq[s:e, None, :] - X[None, :, :]) ** 2, axis=-1) > radius ** 2
+        far = sq_q[s:e, None] + sq[None, :] - 2.0 * (Xq[s:e] @ X.T) > radius ** 2
         best[s:e] = np.where(far, cos, -np.inf).max(axis=1)
     return float(np.mean(best >= 1.0 - float(margin)))
 
@@ -113,12 +115,10 @@ def track_candidates(matches: Matches, reference_frame: int, margin: float = CAN
     position; the one on the vertex's side of the crossing is the one the motion continues to
     (without the velocity term, CesiumMan realistic: 0.81 of static, worse than no choice).
     """
-    if matches.alt_uv is None or matches.alt_cos is None:
-        raise ValueError("track_candidates needs matches with alternatives (match_vertices(alternatives=...))")
+    live = matches.weight > 0
+    ambiguous = live & matches.ambiguous(margin)
     L = matches.uv.shape[0]
     ref = int(reference_frame)
-    live = matches.weight > 0
-    ambiguous = live & np.isfinite(matches.alt_cos) & (matches.alt_cos >= matches.cos - float(margin))
     uv = matches.uv.copy()
     moved = np.zeros(live.shape, dtype=bool)
     for frames in (range(ref + 1, L), range(ref - 1, -1, -1)):

@@ -39,11 +39,14 @@ import numpy as np
 
 from ..core.camera import project
 from ..matching.correspond import Matches, reprojection_term
+from ..matching.lookalike import CANDIDATE_MARGIN, CANDIDATE_RADIUS
 from ..objectives.objective import CorrespondenceObjective, _gather_pairs, _scatter_add_pairs
 
-ALT_RADIUS = 3.0  # feature pixels: a second candidate must be at least this far from the first
+# a second candidate at least ALT_RADIUS feature pixels from the first; ambiguous within ALT_MARGIN
+# (cosine): the default fit's own values (md_classic.matching.lookalike)
+ALT_RADIUS = CANDIDATE_RADIUS
+ALT_MARGIN = CANDIDATE_MARGIN
 HYP_FULL = True  # part-flip hypotheses fitted from the reference pose with the full schedule
-ALT_MARGIN = 0.05  # cosine: a second candidate this close to the first's score makes the match ambiguous
 
 
 def candidate_pairs(matches: Matches, margin: float = ALT_MARGIN, rescue: bool = True):
@@ -54,9 +57,7 @@ def candidate_pairs(matches: Matches, margin: float = ALT_MARGIN, rescue: bool =
     but that have an alternative), the alternative target and where it exists (its cosine
     within ``margin`` of the first's). The reference frame keeps weight 0.
     """
-    if matches.alt_uv is None:
-        raise ValueError("candidate_pairs needs matches with alternatives (match_vertices(alternatives=...))")
-    has_alt = np.isfinite(matches.alt_cos) & (matches.alt_cos >= matches.cos - margin)
+    has_alt = matches.ambiguous(margin)
     weight = matches.weight.copy()
     if rescue:
         # cos^4 as a passed match; frames where the first match was rejected for another reason

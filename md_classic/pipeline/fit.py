@@ -576,6 +576,15 @@ def _remaining(deadline):
     return None if deadline is None else max(0.0, deadline - optimize.clock())
 
 
+def _correspondence_objective(prob: FitProblem, model, matches, corr_weights, views, kind=CorrespondenceObjective):
+    """The correspondence objective of the fit's weights over ``matches`` (first view) and
+    ``views`` (further (camera, matches) pairs) for ``model`` (the rig, NJF handles or a vertex
+    subset); ``kind``: the class (the experimental candidate objective takes the same arguments)."""
+    w = prob.config.weights
+    return kind(model, prob.camera, matches, corr_weights, match_weight=w.match, isometry_weight=w.isometry,
+                acceleration_weight=w.acceleration, acceleration_groups=RIG_ACCELERATION_GROUPS, views=views)
+
+
 def _run_correspondence(prob: FitProblem, basis, deadline):
     """Stage "correspondence": the smooth correspondence fit (and with
     ``correspondence+render`` its refinement on the reference objective). Returns
@@ -605,9 +614,7 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
     smooth_options = SmoothOptions(schedule=cc.schedule, ftol=cc.ftol, time_limit=_remaining(deadline))
     ambiguity = lookalike = None
     if cc.ambiguity == "off":
-        corr = CorrespondenceObjective(obj_model, prob.camera, obj_matches, corr_weights, match_weight=w.match,
-                                       isometry_weight=w.isometry, acceleration_weight=w.acceleration,
-                                       acceleration_groups=RIG_ACCELERATION_GROUPS, views=view_pairs)
+        corr = _correspondence_objective(prob, obj_model, obj_matches, corr_weights, view_pairs)
         lookalike = prob.lookalike
         if lookalike is not None and lookalike["applied"]:
             res = _lookalike_fit(prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis,
@@ -617,9 +624,8 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
     else:  # experimental (issue 14): second candidate matches where the features are ambiguous
         from ..optim import ambiguity as amb
 
-        corr = amb.CandidateCorrespondenceObjective(
-            obj_model, prob.camera, obj_matches, corr_weights, match_weight=w.match, isometry_weight=w.isometry,
-            acceleration_weight=w.acceleration, acceleration_groups=RIG_ACCELERATION_GROUPS, views=view_pairs)
+        corr = _correspondence_objective(prob, obj_model, obj_matches, corr_weights, view_pairs,
+                                         kind=amb.CandidateCorrespondenceObjective)
         res = amb.minimize(corr, basis, prob.reference_frame, smooth_options, progress=cfg.output.progress,
                            reference=prob.objective, to_reference=getattr(fit_model, "full_params", None),
                            method=cc.ambiguity)
@@ -684,7 +690,7 @@ def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, 
     """
     from ..matching.lookalike import drop_hidden
 
-    cfg, w = prob.config, prob.config.weights
+    cfg = prob.config
     robust, iters = smooth_options.schedule[0]
     probe_options = replace(smooth_options, schedule=((robust, min(int(iters), OCCLUSION_PROBE_ITERATIONS)),))
     probe = minimize_smooth(corr, basis, probe_options, progress=cfg.output.progress)
@@ -698,10 +704,7 @@ def _occlusion_probe(prob: FitProblem, corr, fit_model, obj_model, obj_matches, 
     except KeyboardInterrupt:  # between the two fits: keep the probe's result
         probe.interrupted, probe.message = True, "interrupted; best result so far kept"
         return probe, corr, 0.0
-    corr = CorrespondenceObjective(obj_model, prob.camera, matches, corr_weights, match_weight=w.match,
-                                   isometry_weight=w.isometry, acceleration_weight=w.acceleration,
-                                   acceleration_groups=RIG_ACCELERATION_GROUPS, views=views)
-    return probe, corr, dropped
+    return probe, _correspondence_objective(prob, obj_model, matches, corr_weights, views), dropped
 
 
 def _render_objective(prob: FitProblem, fit_model, params: np.ndarray) -> float:
@@ -750,7 +753,7 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         cont.stages = (probe_stages + [dict(st, stage="re-fit (discarded): " + st["stage"]) for st in refit.stages]
                        + [dict(st, stage="tracked fit: " + st["stage"]) for st in cont.stages])
         cont.history = probe.history + refit.history + cont.history
-        cont.n_evaluations += probe.n_evaluations + refit.n_evaluations
+        cont.n_evaluations += refit.n_evaluations  # cont's objective is the probe's: its count includes the probe
         record["kept"] = "tracked"
         return cont
     refit.stages = probe_stages + refit.stages
