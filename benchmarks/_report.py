@@ -9,6 +9,7 @@ from __future__ import annotations
 import datetime
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -45,7 +46,7 @@ def write_markdown(name: str, body: str, *, title: str | None = None, note: str 
     out = Path(out_dir) if out_dir is not None else DOCS_RESULTS
     out.mkdir(parents=True, exist_ok=True)
     script = Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "?"
-    command = " ".join(["python", f"benchmarks/{script}", *sys.argv[1:]])
+    command = shlex.join(["python", f"benchmarks/{script}", *sys.argv[1:]])
     try:
         load = f", load average {os.getloadavg()[0]:.1f}"
     except OSError:

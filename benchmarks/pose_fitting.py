@@ -359,12 +359,12 @@ def markdown_table(results) -> str:
 VARIANTS = ("unique", "realistic", "coarse", "dropout", "turn")
 
 
-def variant_realism(name: str, share: float, drift: float):
+def variant_realism(name: str, share: float, drift: float, seed: int = 0):
     """The :class:`md_classic.datasets.synthetic.Realism` of a benchmark variant: ``unique`` (the
     generator's unique features), ``realistic`` (mirror sharing ``share`` and drift ``drift``),
     and realistic plus ``coarse`` (features at 1/16 of the video resolution: half the feature
     size at the same video size), ``dropout`` (a limb fades out for a few frames) or ``turn``
-    (the body turns 180 degrees over 3 frames mid-clip)."""
+    (the body turns 180 degrees over 3 frames mid-clip); ``seed``: the drift field's seed."""
     from md_classic.datasets.synthetic import Realism
 
     if name == "unique":
@@ -372,7 +372,20 @@ def variant_realism(name: str, share: float, drift: float):
     if name not in VARIANTS:
         raise SystemExit(f"unknown variant {name!r} ({', '.join(VARIANTS)})")
     return Realism(share=share, drift=drift, dropout=name == "dropout", turn=name == "turn",
-                   video_to_feature=16 if name == "coarse" else 8)
+                   video_to_feature=16 if name == "coarse" else 8, seed=int(seed))
+
+
+def build_case(name: str, noise: float, variant: str = "unique", *, share: float = 1.0, drift: float = 0.3,
+               seed: int = 0, quick: bool = False, channels: int = 64, views: bool = False):
+    """The benchmark case ``name`` (a dict, see CASES) of a variant (``variant_realism``), at the
+    full or the quick size; the coarse variant keeps the video size and halves the features.
+    None when its data or module is not available."""
+    size = dict(QUICK) if quick else {"channels": channels}
+    realism = variant_realism(variant, share, drift, seed)
+    if realism is not None and realism.video_to_feature == 16:  # same video, half the features
+        fs0 = size.get("fs", (88, 160))
+        size["fs"] = (fs0[0] // 2, fs0[1] // 2)
+    return CASES[name](noise, view2=views, realism=realism, **size)
 
 
 def _git_commit() -> str:
@@ -629,12 +642,9 @@ def main(argv=None):
     for name, noise, variant in ((n, float(x), v) for n in args.cases.split(",")
                                  for x in args.noise.split(",") for v in variants):
         if True:
-            size = dict(QUICK) if args.quick else {"channels": args.channels}
             realism = variant_realism(variant, args.share, args.drift)
-            if realism is not None and realism.video_to_feature == 16:  # same video, half the features
-                fs0 = size.get("fs", (88, 160))
-                size["fs"] = (fs0[0] // 2, fs0[1] // 2)
-            case = CASES[name](noise, view2=args.views, realism=realism, **size)
+            case = build_case(name, noise, variant, share=args.share, drift=args.drift, quick=args.quick,
+                              channels=args.channels, views=args.views)
             if case is None:
                 print(f"{name}: skipped (data or module not available)", flush=True)
                 continue
