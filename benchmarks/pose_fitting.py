@@ -642,7 +642,6 @@ def main(argv=None):
     for name, noise, variant in ((n, float(x), v) for n in args.cases.split(",")
                                  for x in args.noise.split(",") for v in variants):
         if True:
-            realism = variant_realism(variant, args.share, args.drift)
             case = build_case(name, noise, variant, share=args.share, drift=args.drift, quick=args.quick,
                               channels=args.channels, views=args.views)
             if case is None:
