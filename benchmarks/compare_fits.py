@@ -102,6 +102,27 @@ def markdown(records: list[dict], summary: dict, labels: tuple[str, str], kw: tu
     return "\n".join(lines)
 
 
+def _run_pairs(records: list, names, variants, seeds, kw, args, t0) -> None:
+    """Fit A and B on every (case, variant, seed), appending one record per pair to ``records``
+    and printing it (so that an interrupted run keeps the pairs already fitted)."""
+    missing = set()  # cases whose data or module is not available
+    for name, variant, seed in ((n, v, s) for n in names for v in variants
+                                for s in (seeds if v != "unique" else [0])):
+        if name in missing:
+            continue
+        case = pf.build_case(name, args.noise, variant, share=args.share, drift=args.drift, seed=seed,
+                             quick=args.quick)
+        if case is None:
+            print(f"{name}: skipped (data or module not available)", flush=True)
+            missing.add(name)
+            continue
+        (ra, sa), (rb, sb) = fit_ratio(case, kw[0]), fit_ratio(case, kw[1])
+        records.append({"case": name, "variant": variant, "seed": seed, "ratio_a": ra, "ratio_b": rb,
+                        "seconds_a": sa, "seconds_b": sb})
+        print(f"{name:15s} {variant:9s} {seed:4d}  {ra:10.3f} {rb:10.3f} {rb / ra:6.3f}   "
+              f"({sa:.1f} / {sb:.1f} s; {time.perf_counter() - t0:.0f} s so far)", flush=True)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--a", default="{}", help="fit() keywords of configuration A, JSON (default: the default fit)")
@@ -136,24 +157,23 @@ def main(argv=None) -> dict:
     records = []
     t0 = time.perf_counter()
     print(f"{'case':15s} {'variant':9s} seed  {labels[0]:>10s} {labels[1]:>10s}   B/A", flush=True)
-    for name in args.cases.split(","):
+    names = args.cases.split(",")
+    for name in names:
         if name not in pf.CASES:
             sys.exit(f"unknown case {name!r} ({', '.join(pf.CASES)})")
-        for variant in variants:
-            for seed in (seeds if variant != "unique" else [0]):
-                case = pf.build_case(name, args.noise, variant, share=args.share, drift=args.drift, seed=seed,
-                                     quick=args.quick)
-                if case is None:
-                    print(f"{name}: skipped (data or module not available)", flush=True)
-                    break
-                (ra, sa), (rb, sb) = fit_ratio(case, kw[0]), fit_ratio(case, kw[1])
-                records.append({"case": name, "variant": variant, "seed": seed, "ratio_a": ra, "ratio_b": rb,
-                                "seconds_a": sa, "seconds_b": sb})
-                print(f"{name:15s} {variant:9s} {seed:4d}  {ra:10.3f} {rb:10.3f} {rb / ra:6.3f}   "
-                      f"({sa:.1f} / {sb:.1f} s; {time.perf_counter() - t0:.0f} s so far)", flush=True)
+    try:
+        _run_pairs(records, names, variants, seeds, kw, args, t0)
+        interrupted = False
+    except KeyboardInterrupt:  # keep the pairs fitted so far
+        print(f"\ninterrupted: summarising the {len(records)} pairs fitted so far", flush=True)
+        if not records:
+            sys.exit(1)
+        interrupted = True
     summary = summarise(records)
     body = markdown(records, summary, labels, kw)
-    print("\n" + body.split("\n\n")[1])
+    if interrupted:
+        body = "**Interrupted**: only the pairs below were fitted.\n\n" + body
+    print("\n" + body.split("\n\n")[2 if interrupted else 1])
     import _report  # benchmarks/_report.py
 
     out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"

@@ -61,3 +61,32 @@ def test_bad_arguments_exit_with_a_message():
         compare_fits.main(["--b", "{not json"])
     with pytest.raises(SystemExit, match="unknown variant"):
         compare_fits.main(["--b", "{}", "--variants", "sideways"])
+
+
+def test_interrupt_keeps_the_pairs_fitted_so_far(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_ratio(case, kw):
+        calls.append(kw)
+        if len(calls) > 2:  # the second pair's first fit is interrupted
+            raise KeyboardInterrupt
+        return (0.5, 1.0) if not kw else (0.25, 2.0)
+
+    monkeypatch.setattr(compare_fits, "fit_ratio", fake_ratio)
+    monkeypatch.setattr(compare_fits.pf, "build_case", lambda *a, **k: {"fake": True})
+    s = compare_fits.main(["--b", '{"n_basis": 3}', "--cases", "creature_bend", "--variants", "realistic",
+                           "--seeds", "0,1", "--out-dir", str(tmp_path), "--name", "i"])
+    assert s["n"] == 1 and s["gmean_b_over_a"] == pytest.approx(0.5)
+    page = (tmp_path / "compare_i.md").read_text()
+    assert "**Interrupted**" in page and "| creature_bend | realistic | 0 |" in page
+    assert "| creature_bend | realistic | 1 |" not in page
+
+
+def test_cases_without_data_are_skipped(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(compare_fits.pf, "build_case",
+                        lambda name, *a, **k: None if name == "bunny_bend" else {"fake": True})
+    monkeypatch.setattr(compare_fits, "fit_ratio", lambda case, kw: (0.4, 1.0))
+    s = compare_fits.main(["--b", "{}", "--cases", "bunny_bend,creature_bend", "--seeds", "0,1",
+                           "--out-dir", str(tmp_path)])
+    assert s["n"] == 2 and set(s["per_case"]) == {"creature_bend"}
+    assert capsys.readouterr().out.count("bunny_bend: skipped") == 1
