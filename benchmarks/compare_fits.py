@@ -38,11 +38,8 @@ TIE = 0.01
 
 def fit_ratio(case, kw: dict) -> tuple[float, float]:
     """(error over the static first frame's, wall seconds) of ``fit(**kw)`` on a benchmark case."""
-    L = len(case["gt_vertices"])
-    static_v = np.repeat(case["gt_vertices"][:1], L, 0)
-    static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
     key = "MPJPE" if case["gt_joints"] is not None else "PVE"
-    static = pf.evaluate(case, static_v, static_j)[key]
+    static = pf.static_metrics(case)[key]
     m = pf.run_md(case, "correspondence", **kw)
     return m[key] / static, m["seconds"]
 
@@ -180,7 +177,7 @@ def main(argv=None) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / f"compare_{args.name}.json", "w") as fh:
         json.dump({"a": kw[0], "b": kw[1], "labels": labels, "records": records,
-                   "summary": {k: v for k, v in summary.items()}}, fh, indent=2)
+                   "summary": summary}, fh, indent=2)
     page = _report.write_markdown(f"compare_{args.name}", body, title=f"benchmarks/compare_fits.py: {args.name}",
                                   out_dir=args.out_dir)
     print(f"wrote {out_dir / f'compare_{args.name}.json'} and {page}")

@@ -266,6 +266,14 @@ def evaluate(case, vertices, joints):
     return out
 
 
+def static_metrics(case) -> dict:
+    """:func:`evaluate` of the static first frame held for the whole clip (the ratios' baseline)."""
+    L = len(case["gt_vertices"])
+    static_v = np.repeat(case["gt_vertices"][:1], L, 0)
+    static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
+    return evaluate(case, static_v, static_j)
+
+
 def run_md(case, objective, rgb=None, **kw):
     from md_classic.pipeline.fit import fit
 
@@ -386,16 +394,6 @@ def build_case(name: str, noise: float, variant: str = "unique", *, share: float
         fs0 = size.get("fs", (88, 160))
         size["fs"] = (fs0[0] // 2, fs0[1] // 2)
     return CASES[name](noise, view2=views, realism=realism, **size)
-
-
-def _git_commit() -> str:
-    import subprocess
-
-    try:
-        return subprocess.run(["git", "-C", str(Path(__file__).resolve().parents[1]), "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, check=True).stdout.strip()
-    except Exception:  # noqa: BLE001 - a tarball without git
-        return "unknown"
 
 
 REALISM_ROWS = (("md_before", "default, --lookalike off"), ("md_default", "default"),
@@ -525,13 +523,15 @@ def write_realism_docs(results, stem: str, how: str, share: float, drift: float,
     commands behind the rows)."""
     import datetime
 
+    import _report  # benchmarks/_report.py
+
     docs = Path(__file__).resolve().parents[1] / "docs"
     if json_too:
         with open(docs / f"{stem}.json", "w") as fh:
             json.dump(results, fh, indent=2)
     with open(docs / f"{stem}.md", "w") as fh:
         fh.write(f"# Pose fitting on realistic features\n\n{datetime.date.today().isoformat()}, commit "
-                 f"{_git_commit()}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
+                 f"{_report.git_commit()}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
                  f"generator's unique features; realistic = mirror sharing {share}, drift {drift}; coarse, "
                  f"dropout, turn = realistic plus that.\n\n{realism_table(results)}\n\n```\n"
                  f"{quality_verdict(results if verdict_rows is None else verdict_rows)}\n```\n")
@@ -648,9 +648,7 @@ def main(argv=None):
                 print(f"{name}: skipped (data or module not available)", flush=True)
                 continue
             L = len(case["gt_vertices"])
-            static_v = np.repeat(case["gt_vertices"][:1], L, 0)
-            static_j = None if case["gt_joints"] is None else np.repeat(case["gt_joints"][:1], L, 0)
-            rows = {"static": dict(evaluate(case, static_v, static_j), seconds=0.0)}
+            rows = {"static": dict(static_metrics(case), seconds=0.0)}
             want = set((args.rows or ("reference,default" if realism_mode else "reference,rgb,per_face,default")).split(","))
             if args.torch:  # the published optimiser (torch reference)
                 rows["torch_published"] = run_torch(case, args.torch_iters, args.torch_threads)

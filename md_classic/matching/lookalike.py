@@ -75,21 +75,20 @@ def lookalike_share(vertex_features: np.ndarray, visible: np.ndarray, rest_verti
     idx = np.flatnonzero(np.asarray(visible, bool))
     if len(idx) < 2:
         return 0.0
-    query = idx
+    q = np.arange(len(idx))  # the queried vertices, as positions in idx
     if len(idx) > max_vertices:
-        query = idx[np.linspace(0, len(idx) - 1, max_vertices).round().astype(np.int64)]
+        q = np.linspace(0, len(idx) - 1, max_vertices).round().astype(np.int64)
     f = np.asarray(vertex_features, np.float32)[idx]
     f /= np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
-    fq = np.asarray(vertex_features, np.float32)[query]
-    fq /= np.maximum(np.linalg.norm(fq, axis=1, keepdims=True), 1e-12)
     X = np.asarray(rest_vertices, np.float64)
     radius = float(distance) * float(np.linalg.norm(X.max(0) - X.min(0)))
-    Xq, X = X[query], X[idx]
-    best = np.full(len(query), -np.inf)
+    X = X[idx]
+    fq, Xq = f[q], X[q]
+    best = np.full(len(q), -np.inf)
     sq, sq_q = np.sum(X * X, axis=1), np.sum(Xq * Xq, axis=1)
     block = max(1, min(256, 4_000_000 // len(idx)))  # [block, n] temporaries: ~32 MB on any mesh
-    for s in range(0, len(query), block):
-        e = min(s + block, len(query))
+    for s in range(0, len(q), block):
+        e = min(s + block, len(q))
         cos = fq[s:e] @ f.T
         far = sq_q[s:e, None] + sq[None, :] - 2.0 * (Xq[s:e] @ X.T) > radius ** 2
         best[s:e] = np.where(far, cos, -np.inf).max(axis=1)

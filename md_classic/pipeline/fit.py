@@ -738,7 +738,6 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         return probe  # its best point is the best result so far
     refit = minimize_smooth(refit_obj, basis, replace(smooth_options, time_limit=_remaining(deadline)),
                             progress=progress)
-    probe_stages = [dict(st, stage="occlusion probe: " + st["stage"]) for st in probe.stages]
     record["kept"] = "refit"
     if not (refit.interrupted or refit.message == "time limit reached"):
         try:
@@ -750,16 +749,21 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe: continuing the probe")
         cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
                                progress=progress, start=probe.coeffs)
-        cont.stages = (probe_stages + [dict(st, stage="re-fit (discarded): " + st["stage"]) for st in refit.stages]
-                       + [dict(st, stage="tracked fit: " + st["stage"]) for st in cont.stages])
-        cont.history = probe.history + refit.history + cont.history
-        cont.n_evaluations += refit.n_evaluations  # cont's objective is the probe's: its count includes the probe
         record["kept"] = "tracked"
-        return cont
-    refit.stages = probe_stages + refit.stages
-    refit.history = probe.history + refit.history
-    refit.n_evaluations += probe.n_evaluations
-    return refit
+        # cont's objective is the probe's: its evaluation count includes the probe's already
+        return _chained(cont, [("occlusion probe: ", probe, False), ("re-fit (discarded): ", refit, True)],
+                        "tracked fit: ")
+    return _chained(refit, [("occlusion probe: ", probe, True)], "")
+
+
+def _chained(last, earlier, last_prefix: str):
+    """``last`` (an OptimizeResult) with the stages and history of the ``earlier`` runs before
+    its own: earlier = [(stage-name prefix, result, whether its evaluations add to last's)]."""
+    last.stages = ([dict(st, stage=prefix + st["stage"]) for prefix, r, _ in earlier for st in r.stages]
+                   + [dict(st, stage=last_prefix + st["stage"]) for st in last.stages])
+    last.history = [h for _, r, _ in earlier for h in r.history] + last.history
+    last.n_evaluations += sum(r.n_evaluations for _, r, counted in earlier if counted)
+    return last
 
 
 def _run_reference(prob: FitProblem, basis, deadline):
