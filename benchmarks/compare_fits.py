@@ -21,6 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -30,6 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import _report  # noqa: E402  (benchmarks/_report.py)
 import pose_fitting as pf  # noqa: E402
 
 # Two ratios within this relative difference count as a tie.
@@ -120,6 +123,20 @@ def _run_pairs(records: list, names, variants, seeds, kw, args, t0) -> None:
               f"({sa:.1f} / {sb:.1f} s; {time.perf_counter() - t0:.0f} s so far)", flush=True)
 
 
+def _ours_or_absent(path: Path) -> bool:
+    """Whether ``path`` may be (over)written: it does not exist, or it is a page or JSON this
+    script wrote (its title line, or its top-level keys)."""
+    if not path.exists():
+        return True
+    if not path.is_file():
+        return False
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    if path.suffix == ".md":
+        return head.startswith(b"# benchmarks/compare_fits.py: ")
+    return head.lstrip().startswith(b'{\n  "a": ')
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--a", default="{}", help="fit() keywords of configuration A, JSON (default: the default fit)")
@@ -143,6 +160,15 @@ def main(argv=None) -> dict:
         sys.exit(f"--a / --b must be JSON objects of fit() keywords: {e}")
     if not all(isinstance(k, dict) for k in kw):
         sys.exit("--a / --b must be JSON objects of fit() keywords")
+    if not re.fullmatch(r"[A-Za-z0-9_-]+", args.name):
+        sys.exit(f"--name must be letters, digits, '_' or '-' (it names files), got {args.name!r}")
+    out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"
+    json_path = out_dir / f"compare_{args.name}.json"
+    md_path = (Path(args.out_dir) if args.out_dir else _report.DOCS_RESULTS) / f"compare_{args.name}.md"
+    for path in (json_path, md_path):
+        if not _ours_or_absent(path):
+            sys.exit(f"{path}: exists and was not written by compare_fits.py; not overwriting it "
+                     f"(choose another --name or --out-dir)")
     labels = tuple(args.labels.split(","))
     if len(labels) != 2:
         sys.exit("--labels needs two names, comma-separated")
@@ -171,16 +197,15 @@ def main(argv=None) -> dict:
     if interrupted:
         body = "**Interrupted**: only the pairs below were fitted.\n\n" + body
     print("\n" + body.split("\n\n")[2 if interrupted else 1])
-    import _report  # benchmarks/_report.py
-
-    out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
-    with open(out_dir / f"compare_{args.name}.json", "w") as fh:
+    tmp = json_path.with_suffix(".json.tmp")
+    with open(tmp, "w") as fh:
         json.dump({"a": kw[0], "b": kw[1], "labels": labels, "records": records,
                    "summary": summary}, fh, indent=2)
+    os.replace(tmp, json_path)
     page = _report.write_markdown(f"compare_{args.name}", body, title=f"benchmarks/compare_fits.py: {args.name}",
                                   out_dir=args.out_dir)
-    print(f"wrote {out_dir / f'compare_{args.name}.json'} and {page}")
+    print(f"wrote {json_path} and {page}")
     return summary
 
 

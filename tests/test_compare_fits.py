@@ -90,3 +90,28 @@ def test_cases_without_data_are_skipped(tmp_path, monkeypatch, capsys):
                            "--out-dir", str(tmp_path)])
     assert s["n"] == 2 and set(s["per_case"]) == {"creature_bend"}
     assert capsys.readouterr().out.count("bunny_bend: skipped") == 1
+
+
+def test_never_overwrites_a_file_it_did_not_write(tmp_path, monkeypatch):
+    monkeypatch.setattr(compare_fits.pf, "build_case", lambda *a, **k: {"fake": True})
+    monkeypatch.setattr(compare_fits, "fit_ratio", lambda case, kw: (0.4, 1.0))
+    args = ["--b", "{}", "--cases", "creature_bend", "--seeds", "0", "--out-dir", str(tmp_path), "--name", "n"]
+    compare_fits.main(args)
+    compare_fits.main(args)  # its own files: rewritten
+    for name in ("compare_n.md", "compare_n.json"):
+        mine = tmp_path / name
+        mine.write_text("a user's notes\n")
+        with pytest.raises(SystemExit, match="not written by compare_fits"):
+            compare_fits.main(args)
+        assert mine.read_text() == "a user's notes\n"
+        mine.unlink()
+    (tmp_path / "compare_n.json").mkdir()  # not a file at all
+    with pytest.raises(SystemExit, match="not written by compare_fits"):
+        compare_fits.main(args)
+
+
+@pytest.mark.parametrize("name", ["../escape", "a/b", "", "x.md"])
+def test_name_cannot_leave_the_output_folder(tmp_path, name):
+    with pytest.raises(SystemExit, match="--name"):
+        compare_fits.main(["--b", "{}", "--out-dir", str(tmp_path), "--name", name])
+    assert list(tmp_path.iterdir()) == []
