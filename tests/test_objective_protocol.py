@@ -121,3 +121,40 @@ def test_the_frozen_driver_speaks_the_protocol(objectives):
     minimize_frozen(rec, B, OptimizeOptions(n_stages=1, max_recasts=1, inner_iterations=2), progress=False)
     frozen = [c for c in rec.calls if "casts" in c]
     assert frozen and all(c["casts"] is not None and "frames" in c for c in frozen)
+
+
+def test_last_call_never_pairs_a_value_with_another_key(monkeypatch):
+    """An interrupt between storing a new forward value and its key left the cache answering the
+    old key with the new value (a Ctrl-C mid-fit then crashed the final evaluation)."""
+    import types
+
+    import md_classic.models.base as base
+
+    calls = []
+
+    def fn(x):
+        calls.append(x.copy())
+        return x * 2.0
+
+    cache = base.LastCall(fn)
+    x1, x2 = np.ones((2, 3)), np.full((8, 3), 5.0)
+    assert np.array_equal(cache(x1), x1 * 2)
+
+    real = base.np
+    raised = []
+
+    def array(*a, **k):  # the interrupt lands while the new key is being stored
+        if not raised:
+            raised.append(True)
+            raise KeyboardInterrupt
+        return real.array(*a, **k)
+
+    shim = types.SimpleNamespace(**{n: getattr(real, n) for n in dir(real) if not n.startswith("__")})
+    shim.array = array
+    monkeypatch.setattr(base, "np", shim)
+    with pytest.raises(KeyboardInterrupt):
+        cache(x2)
+    monkeypatch.setattr(base, "np", real)
+    assert np.array_equal(cache(x1), x1 * 2)  # recomputed, not x2's value
+    assert np.array_equal(cache(x2), x2 * 2)
+    assert len(calls) == 4

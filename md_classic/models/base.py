@@ -101,6 +101,13 @@ class LastCall:
 
     def __call__(self, x: np.ndarray):
         if self._key is None or self._key.shape != np.shape(x) or not np.array_equal(self._key, x):
-            self._value = self.fn(x)
-            self._key = np.array(x, dtype=np.float64)
+            # Forget the old key first and store the new one last: a Ctrl-C or SIGTERM landing
+            # between the two stores used to pair the new value with the old key, so that the
+            # final evaluation at the best point got another point's vertices (a 2-frame
+            # window's against 8 frames' rotations: a crash instead of the saved result).
+            self._key = None
+            value = self.fn(x)
+            key = np.array(x, dtype=np.float64)
+            self._value = value
+            self._key = key
         return self._value
