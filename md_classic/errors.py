@@ -8,8 +8,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import stat
 import warnings
-
 
 
 class InputError(ValueError):
@@ -70,25 +70,38 @@ def _format_warning(message, category, filename, lineno, line=None):
 warnings.formatwarning = _format_warning
 
 
+def _data_errors() -> tuple:
+    """What a reader may raise on bad binary data besides ValueError (evaluated only when an
+    exception reaches :func:`reading`, so that importing this module stays light)."""
+    import pickle
+    import struct
+    import zipfile
+
+    return (zipfile.BadZipFile, zipfile.LargeZipFile, pickle.UnpicklingError, struct.error, EOFError,
+            OverflowError)
+
+
 @contextlib.contextmanager
 def reading(path: str | os.PathLike | None, what: str = "file", malformed: tuple = ()):
     """Context manager: any way reading the user's file ``path`` can fail becomes one
     :class:`InputError` naming it (InputErrors raised inside pass through unchanged).
 
-    OSError (missing, a directory, unreadable), RecursionError (absurdly nested JSON),
-    MemoryError, UnicodeDecodeError, JSON errors, LinAlgError and other ValueErrors are
-    caught; ``malformed``: further exception types that mean "the content has the wrong
-    structure" for this reader (e.g. KeyError, TypeError for a JSON schema walked by hand).
-    ``what`` names the kind of file in messages ("camera file", "glTF file").
+    Converted: OSError (missing, a directory, unreadable), RecursionError (absurdly nested
+    JSON), MemoryError, UnicodeDecodeError, JSON errors, LinAlgError, other ValueErrors and the
+    binary readers' failures (zipfile.BadZipFile/LargeZipFile, pickle.UnpicklingError,
+    struct.error, EOFError, OverflowError). ``malformed``: further exception types that mean
+    "the content has the wrong structure" for this reader (e.g. KeyError, TypeError for a JSON
+    schema walked by hand); they take precedence over the binary failures. ``what`` names the
+    kind of file in messages ("camera file", "glTF file", ".npy file").
     """
     try:
         yield
     except InputError:
         raise
     except RecursionError:
-        raise InputError(path, f"{what} is nested too deeply to read") from None
+        raise InputError(path, f"{what} is nested too deeply to read (corrupt or hostile)") from None
     except MemoryError:
-        raise InputError(path, f"{what} needs more memory than is available; is it corrupt?") from None
+        raise InputError(path, f"{what} is too large to read into memory (corrupt?)") from None
     except IsADirectoryError:
         raise InputError(path, f"is a directory, expected a {what}") from None
     except FileNotFoundError:
@@ -96,17 +109,33 @@ def reading(path: str | os.PathLike | None, what: str = "file", malformed: tuple
     except OSError as e:
         raise InputError(path, f"cannot read {what}: {e.strerror or e}") from None
     except UnicodeDecodeError as e:
-        raise InputError(path, f"{what} is not UTF-8 text (bad byte at offset {e.start})") from None
+        raise InputError(path, f"{what} is not {e.encoding.upper()} text (bad byte at offset {e.start})") from None
     except json.JSONDecodeError as e:
         raise InputError(path, f"{what} is not valid JSON ({e})") from None
-    except ValueError as e:
+    except malformed as e:
+        raise InputError(path, f"malformed {what} ({type(e).__name__}: {e})") from None
+    except (ValueError,) + _data_errors() as e:
         # numpy.linalg.LinAlgError is a ValueError; numpy is not imported here so that the CLI's
         # start-up (which imports this module first) stays light and interruptible
         if type(e).__name__ == "LinAlgError":
             raise InputError(path, f"{what} holds a singular or invalid matrix ({e})") from None
-        raise InputError(path, f"unreadable {what}: {e}") from None
-    except malformed as e:
-        raise InputError(path, f"malformed {what} ({type(e).__name__}: {e})") from None
+        detail = str(e).splitlines()[0][:200] if str(e) else ""
+        raise InputError(path, f"corrupt or unreadable {what} ({type(e).__name__}"
+                               f"{': ' + detail if detail else ''})") from None
+
+
+def require_regular_file(path: str | os.PathLike) -> int:
+    """Refuse anything but a regular file (a device such as /dev/zero, a pipe) -> its size.
+
+    Readers that read a whole file would otherwise read a device without end.
+    """
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise InputError(path, f"cannot read file: {e.strerror or e}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(path, "is not a regular file (a device, pipe or socket?)")
+    return st.st_size
 
 
 def json_depth_exceeds(obj, limit: int) -> bool:

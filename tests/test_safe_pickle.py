@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import collections
 import io
+import json
 import mmap
 import os
 import pickle
@@ -397,7 +398,7 @@ import zlib  # noqa: E402
 
 from hostile_files import deflate_bomb, load_capped, raw_zip  # noqa: E402
 
-from md_classic.io._reading import reading  # noqa: E402
+from md_classic.errors import reading  # noqa: E402
 from md_classic.io.safe_pickle import check_memo_indices  # noqa: E402
 
 # PROTO 2, NONE, LONG_BINPUT 2**28 - 1, STOP: 9 bytes that make the C unpickler size its
@@ -536,9 +537,13 @@ def test_numpy_reconstruct_only_builds_empty_arrays():
 
 @pytest.mark.parametrize("exc, message", [
     (OSError(5, "Input/output error"), "cannot read file: Input/output error"),
-    (RecursionError("deep"), "nested too deeply to read"),
-    (MemoryError(), "too large to read into memory"),
-    (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), "corrupt file: text is not valid utf-8"),
+    (FileNotFoundError(2, "No such file or directory"), "file not found"),
+    (IsADirectoryError(21, "Is a directory"), "is a directory, expected a file"),
+    (RecursionError("deep"), r"file is nested too deeply to read \(corrupt or hostile\)"),
+    (MemoryError(), r"file is too large to read into memory \(corrupt\?\)"),
+    (UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte"), r"file is not UTF-8 text \(bad byte at offset 0\)"),
+    (json.JSONDecodeError("Expecting value", "x", 0), r"file is not valid JSON \(Expecting value"),
+    (OverflowError("too big"), r"corrupt or unreadable file \(OverflowError: too big\)"),
     (ValueError("bad value"), r"corrupt or unreadable file \(ValueError: bad value\)"),
     (zipfile.BadZipFile("File is not a zip file"), r"corrupt or unreadable file \(BadZipFile: File is not a zip file\)"),
     (pickle.UnpicklingError("bad opcode"), r"corrupt or unreadable file \(UnpicklingError: bad opcode\)"),
@@ -546,6 +551,7 @@ def test_numpy_reconstruct_only_builds_empty_arrays():
     (EOFError(), r"corrupt or unreadable file \(EOFError\)"),
 ])
 def test_reading_turns_read_failures_into_one_input_error(exc, message):
+    """One reader of every file kind (md_classic.errors.reading): each failure is one line."""
     with pytest.raises(InputError, match=r"^some/file\.bin: " + message) as info:
         with reading("some/file.bin"):
             raise exc
@@ -556,6 +562,22 @@ def test_reading_turns_read_failures_into_one_input_error(exc, message):
     with pytest.raises(KeyboardInterrupt):  # not a read failure
         with reading("g"):
             raise KeyboardInterrupt
+
+
+def test_reading_names_the_kind_of_file_and_its_malformed_structure():
+    with pytest.raises(InputError, match=r"^c\.json: cannot read camera file: Permission denied$"):
+        with reading("c.json", "camera file"):
+            raise PermissionError(13, "Permission denied")
+    # a reader's own "malformed" types win over the generic binary failures (OverflowError)
+    with pytest.raises(InputError, match=r"^m\.obj: malformed mesh file \(OverflowError: big\)$"):
+        with reading("m.obj", "mesh file", malformed=(OverflowError,)):
+            raise OverflowError("big")
+    with pytest.raises(InputError, match=r"^g\.gltf: malformed glTF file \(KeyError: 'nodes'\)$"):
+        with reading("g.gltf", "glTF file", malformed=(KeyError,)):
+            raise KeyError("nodes")
+    with pytest.raises(KeyError):  # not named malformed here: a bug, not the file's fault
+        with reading("g.gltf", "glTF file"):
+            raise KeyError("nodes")
 
 
 def test_deeply_nested_pickle_is_one_line(tmp_path):

@@ -41,7 +41,7 @@ import numpy as np
 
 from md_classic.errors import InputError, require_file
 from md_classic.io._archive import BoundedZip, read_npz_member
-from md_classic.io._reading import reading, require_regular_file
+from md_classic.errors import reading, require_regular_file
 from md_classic.io.safe_pickle import numpy_globals, restricted_load
 
 KINDS = ("smpl", "smal", "flame")

@@ -15,7 +15,7 @@ import numpy as np
 
 from md_classic.errors import InputError, require_file
 from md_classic.io._archive import BoundedZip, check_claim, read_npy_header, read_npz_member
-from md_classic.io._reading import reading, require_regular_file
+from md_classic.errors import reading, require_regular_file
 from md_classic.io.safe_pickle import load_torch_file
 from md_classic.io.safetensors import load_safetensors
 

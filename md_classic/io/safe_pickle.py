@@ -32,9 +32,8 @@ from typing import Any, BinaryIO, Callable, Mapping
 import numpy as np
 
 from md_classic.errors import InputError
-from md_classic.io._archive import (BoundedZip, read_exactly,  # noqa: F401 (re-export)
-                                    zip_member_data_offset)
-from md_classic.io._reading import reading
+from md_classic.io._archive import BoundedZip, read_exactly
+from md_classic.errors import reading
 
 Allowlist = Mapping[tuple[str, str], Any]
 

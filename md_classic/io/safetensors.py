@@ -15,7 +15,7 @@ from typing import Mapping
 import numpy as np
 
 from md_classic.errors import InputError
-from md_classic.io._reading import reading
+from md_classic.errors import reading
 
 _DTYPES = {
     "F64": np.dtype("<f8"),

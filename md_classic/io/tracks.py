@@ -21,7 +21,7 @@ import numpy as np
 
 from md_classic.errors import InputError, require_file
 from md_classic.io._archive import BoundedZip, read_npz_member
-from md_classic.io._reading import reading, require_regular_file
+from md_classic.errors import reading, require_regular_file
 
 
 @dataclass
