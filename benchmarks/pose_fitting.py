@@ -560,6 +560,54 @@ def merge_runs(paths, share: float, drift: float) -> list[dict]:
     return results
 
 
+def fit_case_rows(name: str, noise: float, variant: str, args, default_kw: dict, realism_mode: bool):
+    """Every requested row (static, published, reference, default, ...) of one case: its result
+    records (printed as they come), or None when the case's data or module is missing."""
+    case = build_case(name, noise, variant, share=args.share, drift=args.drift, quick=args.quick,
+                      channels=args.channels, views=args.views)
+    if case is None:
+        print(f"{name}: skipped (data or module not available)", flush=True)
+        return None
+    rows = {"static": dict(static_metrics(case), seconds=0.0)}
+    want = set((args.rows or ("reference,default" if realism_mode else "reference,rgb,per_face,default")).split(","))
+    if args.torch:  # the published optimiser (torch reference)
+        rows["torch_published"] = run_torch(case, args.torch_iters, args.torch_threads)
+    if "reference" in want:
+        rows["md_reference"] = run_md(case, "reference")
+    if "rgb" in want and not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video
+        rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
+    if "per_face" in want and case["model"] == "njf":  # correspondence, free per-face Jacobians
+        rows["md_per_face"] = run_md(case, "correspondence", njf_handles=0)
+    if "default" in want:
+        rows["md_correspondence"] = run_md(case, "correspondence", **default_kw)
+        rows["md_default"] = rows["md_correspondence"]  # the default objective
+    if args.ambiguity_row:
+        rows["md_ambiguity"] = run_md(case, "correspondence", **{**default_kw, "ambiguity": args.ambiguity_row})
+    if args.before_kw:
+        rows["md_before"] = run_md(case, "correspondence", **json.loads(args.before_kw))
+    if args.match_channels:
+        rows["md_match_pca"] = run_md(case, "correspondence", match_channels=args.match_channels)
+    if args.perfect_tracks:
+        rows["md_perfect_tracks"] = run_md(case, "correspondence", tracks=perfect_tracks(case))
+    if args.views and case.get("views"):
+        rows["md_two_views"] = run_md(case, "correspondence", views=case["views"])
+    key = "MPJPE" if case["gt_joints"] is not None else "PVE"
+    base = rows["static"][key]
+    out = []
+    for rname, m in rows.items():
+        if m is None:
+            continue
+        m["ratio"] = m[key] / base if base > 0 else float("nan")
+        m = dict(m)
+        out.append({"case": name, "noise": noise, "variant": variant, "row": rname, "metric": key,
+                    "quick": bool(args.quick), **m})
+        pa = "PA_MPJPE" if "PA_MPJPE" in m else "PA_PVE"
+        print(f"{name:>15} noise {noise:<5} {variant:>9} {rname:>18}: {key}/static {m['ratio']:.3f}  "
+              f"{key} {m[key]:.4f}+-{m[key + '_std']:.4f}  PA {m[pa]:.4f}+-{m[pa + '_std']:.4f}  "
+              f"Accel {m['Accel']:.4f}+-{m['Accel_std']:.4f}  {m['seconds']:6.1f} s", flush=True)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(CASES))
@@ -641,53 +689,14 @@ def main(argv=None):
     results = []
     for name, noise, variant in ((n, float(x), v) for n in args.cases.split(",")
                                  for x in args.noise.split(",") for v in variants):
-        if True:
-            case = build_case(name, noise, variant, share=args.share, drift=args.drift, quick=args.quick,
-                              channels=args.channels, views=args.views)
-            if case is None:
-                print(f"{name}: skipped (data or module not available)", flush=True)
-                continue
-            L = len(case["gt_vertices"])
-            rows = {"static": dict(static_metrics(case), seconds=0.0)}
-            want = set((args.rows or ("reference,default" if realism_mode else "reference,rgb,per_face,default")).split(","))
-            if args.torch:  # the published optimiser (torch reference)
-                rows["torch_published"] = run_torch(case, args.torch_iters, args.torch_threads)
-            if "reference" in want:
-                rows["md_reference"] = run_md(case, "reference")
-            if "rgb" in want and not args.no_rgb:  # the RGB baseline: MSE on a rendered colour video
-                rows["rgb_mse"] = run_md(case, "reference", rgb=rgb_video(case, noise=noise))
-            if "per_face" in want and case["model"] == "njf":  # correspondence, free per-face Jacobians
-                rows["md_per_face"] = run_md(case, "correspondence", njf_handles=0)
-            if "default" in want:
-                rows["md_correspondence"] = run_md(case, "correspondence", **default_kw)
-                rows["md_default"] = rows["md_correspondence"]  # the default objective
-            if args.ambiguity_row:
-                rows["md_ambiguity"] = run_md(case, "correspondence", **{**default_kw, "ambiguity": args.ambiguity_row})
-            if args.before_kw:
-                rows["md_before"] = run_md(case, "correspondence", **json.loads(args.before_kw))
-            if args.match_channels:
-                rows["md_match_pca"] = run_md(case, "correspondence", match_channels=args.match_channels)
-            if args.perfect_tracks:
-                rows["md_perfect_tracks"] = run_md(case, "correspondence", tracks=perfect_tracks(case))
-            if args.views and case.get("views"):
-                rows["md_two_views"] = run_md(case, "correspondence", views=case["views"])
-            key = "MPJPE" if case["gt_joints"] is not None else "PVE"
-            base = rows["static"][key]
-            for rname, m in rows.items():
-                if m is None:
-                    continue
-                m["ratio"] = m[key] / base if base > 0 else float("nan")
-                m = dict(m)
-                results.append({"case": name, "noise": noise, "variant": variant, "row": rname, "metric": key,
-                                "quick": bool(args.quick), **m})
-                pa = "PA_MPJPE" if "PA_MPJPE" in m else "PA_PVE"
-                print(f"{name:>15} noise {noise:<5} {variant:>9} {rname:>18}: {key}/static {m['ratio']:.3f}  "
-                      f"{key} {m[key]:.4f}+-{m[key + '_std']:.4f}  PA {m[pa]:.4f}+-{m[pa + '_std']:.4f}  "
-                      f"Accel {m['Accel']:.4f}+-{m['Accel_std']:.4f}  {m['seconds']:6.1f} s", flush=True)
-            partial = args.out + ".partial"  # the rows so far, kept if a long run is stopped
-            os.makedirs(os.path.dirname(os.path.abspath(partial)), exist_ok=True)
-            with open(partial, "w") as fh:
-                json.dump(results, fh, indent=2)
+        records = fit_case_rows(name, noise, variant, args, default_kw, realism_mode)
+        if records is None:
+            continue
+        results.extend(records)
+        partial = args.out + ".partial"  # the rows so far, kept if a long run is stopped
+        os.makedirs(os.path.dirname(os.path.abspath(partial)), exist_ok=True)
+        with open(partial, "w") as fh:
+            json.dump(results, fh, indent=2)
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     if args.update and os.path.exists(args.out):
         with open(args.out) as fh:

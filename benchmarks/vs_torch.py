@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from md_classic.reference.compare import _json_default, compare, format_table  # noqa: E402
+from md_classic.reference.compare import json_default, compare, format_table  # noqa: E402
 from md_classic.datasets.synthetic import make_case  # noqa: E402
 
 
@@ -156,7 +156,7 @@ def main(argv=None) -> dict:
     os.makedirs(args.out, exist_ok=True)
     stem = "vs_torch" if args.case == "creature" else f"vs_torch_{args.case}"
     with open(os.path.join(args.out, stem + ".json"), "w", encoding="utf-8") as fh:
-        json.dump(report, fh, indent=2, default=_json_default)
+        json.dump(report, fh, indent=2, default=json_default)
     from md_classic.reference.compare import write_loss_plot
 
     write_loss_plot(os.path.join(args.out, stem + ".png"), report)

@@ -75,7 +75,7 @@ def tiny_njf_problem():
     from md_classic.datasets.synthetic import make_case
     from md_classic.core.reproject import reproject_reference
     from md_classic.models.njf import NJFModel
-    from md_classic.objectives.objective import ReferenceObjective, unit_features
+    from md_classic.objectives import ReferenceObjective, unit_features
 
     case = make_case(n_frames=4, feature_size=(22, 40), n_channels=16, supersample=4,
                      mesh_resolution=(12, 16))

@@ -6,7 +6,7 @@ import pytest
 from md_classic.matching.correspond import UnitFrames, match_vertices
 from md_classic.models.base import ParamGroup
 from md_classic.models.njf import NJFModel
-from md_classic.objectives.objective import CorrespondenceObjective, unit_features
+from md_classic.objectives import CorrespondenceObjective, unit_features
 from md_classic.core.reproject import reproject_reference
 from md_classic.datasets.synthetic import make_case
 from md_classic.core.losses import acceleration_loss, acceleration_loss_vjp
@@ -72,7 +72,7 @@ def test_correspondence_objective_with_acceleration_gradient(small_case):
 
 def test_rig_acceleration_groups_exist_in_the_rig_model():
     # the default prior names LBS parameter groups; a renamed group would silently disable it
-    from md_classic.pipeline.fit import RIG_ACCELERATION_GROUPS, RIG_ACCELERATION_WEIGHT
+    from md_classic.config import RIG_ACCELERATION_GROUPS, RIG_ACCELERATION_WEIGHT
     from md_classic.datasets.synthetic_rigs import make_humanoid
 
     names = {g.name for g in make_humanoid().to_model().groups}

@@ -94,7 +94,7 @@ def test_candidate_objective_uses_the_nearer_target_and_its_gradient_is_exact():
     assert nearer.any() and not nearer[~obj._has_alt].any()
     m2 = Matches(m.vertices, np.where(nearer[..., None], m.alt_uv, m.uv), obj.matches.weight, m.cos, m.fb_error,
                  m.reference_uv)
-    from md_classic.objectives.objective import CorrespondenceObjective
+    from md_classic.objectives import CorrespondenceObjective
 
     plain = CorrespondenceObjective(model, cam, m2, robust="geman_mcclure")
     np.testing.assert_allclose(obj.value_and_grad(P)[2]["matches"], plain.value_and_grad(P)[2]["matches"], rtol=1e-12)

@@ -7,7 +7,7 @@ from md_classic.matching.correspond import (Matches, SmoothedFrames, UnitFrames,
                                             match_two_scales, match_vertices, reprojection_loss, reprojection_loss_vjp,
                                             smooth_unit_features)
 from md_classic.core.reproject import reproject_reference
-from md_classic.objectives.objective import unit_features
+from md_classic.objectives import unit_features
 from md_classic.datasets.synthetic import make_case
 from md_classic.testing import check_vjp
 
@@ -156,7 +156,7 @@ def test_matches_subset_renumbers_to_the_rows(case):
 
 
 def test_gather_pairs_on_every_layout():
-    from md_classic.objectives.objective import _gather_pairs
+    from md_classic.objectives import gather_pairs
 
     rng = np.random.default_rng(5)
     base = rng.standard_normal((7, 4, 3))  # [N, L, 3] memory
@@ -164,11 +164,11 @@ def test_gather_pairs_on_every_layout():
     for V in (base.transpose(1, 0, 2), np.ascontiguousarray(base.transpose(1, 0, 2)),
               base.transpose(1, 0, 2)[:, ::2]):
         vv = vi % V.shape[1]
-        np.testing.assert_array_equal(_gather_pairs(V, li, vv), V[li, vv])
+        np.testing.assert_array_equal(gather_pairs(V, li, vv), V[li, vv])
 
 
 def test_scatter_add_pairs_on_every_layout():
-    from md_classic.objectives.objective import _scatter_add_pairs
+    from md_classic.objectives import scatter_add_pairs
 
     rng = np.random.default_rng(6)
     base = rng.standard_normal((7, 4, 3))
@@ -179,14 +179,14 @@ def test_scatter_add_pairs_on_every_layout():
               base.transpose(1, 0, 2)[:, ::-1]):
         G, want = V.copy(order="K"), np.array(V)
         want[li, vi] += g
-        _scatter_add_pairs(G, li, vi, g)
+        scatter_add_pairs(G, li, vi, g)
         np.testing.assert_array_equal(G, want)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float16])
 def test_frames_normalised_on_demand_equal_unit_features(case, dtype):
     from md_classic.matching.correspond import GivenUnitFrame
-    from md_classic.objectives.objective import ReferenceObjective
+    from md_classic.objectives import ReferenceObjective
 
     feats = case.features.astype(dtype)
     L, A, h, w = feats.shape

@@ -52,7 +52,7 @@ def test_candidate_and_exact_matching_agree_per_evaluation(rig_case):
     the same to 1e-10 at any parameters."""
     from md_classic.matching.correspond import Matches
     from md_classic.pipeline.fit import setup
-    from md_classic.objectives.objective import CorrespondenceObjective
+    from md_classic.objectives import CorrespondenceObjective
 
     c, path = rig_case
     fast = setup(path, c.camera, c.features, model="skin", progress=False)

@@ -4,7 +4,7 @@ import pytest
 
 from md_classic.datasets.demo import motion_errors
 from md_classic.pipeline.fit import fit
-from md_classic.objectives.objective import ReferenceObjective, unit_features
+from md_classic.objectives import ReferenceObjective, unit_features
 from md_classic.models.njf import NJFModel
 from md_classic.optim.optimize import OptimizeOptions, curriculum_windows
 from md_classic.core.reproject import reproject_reference
@@ -120,7 +120,7 @@ def test_blas_threads_are_limited_inside_the_smooth_fit_and_restored():
 def test_auto_backend_choice(monkeypatch):
     import sys as _sys
 
-    from md_classic.pipeline.fit import resolve_backend
+    from md_classic.config import resolve_backend
 
     monkeypatch.delitem(_sys.modules, "open3d", raising=False)
     assert resolve_backend("auto", "correspondence") == "embreex"  # few casts: skip open3d's import

@@ -9,7 +9,7 @@ import pytest
 
 from helpers import OffsetModel, front_camera, icosphere
 from md_classic.core import basis, losses
-from md_classic.objectives.objective import ReferenceObjective, unit_features
+from md_classic.objectives import ReferenceObjective, unit_features
 from md_classic.core.reproject import reproject_reference
 from md_classic.testing import check_vjp
 
@@ -27,7 +27,7 @@ def test_fused_depth_loss_equals_the_two_calls():
 
 
 def test_view_depth_on_every_layout():
-    from md_classic.objectives.objective import depth_gradient_vertices, view_depth
+    from md_classic.objectives import depth_gradient_vertices, view_depth
 
     cam = front_camera()
     base = rng.standard_normal((9, 4, 3))  # [N, L, 3] memory, the LBS output's layout

@@ -51,20 +51,6 @@ ALLOWED = [
     # (TYPE_CHECKING) since matrix_to_quaternion moved to md_classic.core.rotation. The writer
     # belongs with the models' exports (or the pipeline's outputs) when modules move.
     ("io.lbs_glb", "models.lbs", "a format writer that knows a model (type only)"),
-    # compare writes its JSON with the report's encoder; io/outputs.py (the report) is being
-    # reworked by the result-schema work: give the encoder a public name there.
-    ("reference.compare", "io.outputs._json_default", "a private of the report writer"),
-    # the prepare/texture commands write through the glTF writer's and the output folder's
-    # internals; both modules are being hardened (data-safety work): give these public names.
-    ("pipeline.feature_dumps", "io.atomic._make_unique", "a private of the output-folder helper"),
-    ("pipeline.texture", "io.gltf._ARRAY_BUFFER", "a private of the glTF writer"),
-    ("pipeline.texture", "io.gltf._ELEMENT_ARRAY_BUFFER", "a private of the glTF writer"),
-    ("pipeline.texture", "io.gltf._BinBuilder", "a private of the glTF writer"),
-    ("pipeline.texture", "io.gltf._pad4", "a private of the glTF writer"),
-    # the ambiguity modes gather and scatter per-pair terms with the correspondence objective's
-    # helpers; visible since the modules moved into optim/ and objectives/: give them public names.
-    ("optim.ambiguity", "objectives.objective._gather_pairs", "a private of the objectives"),
-    ("optim.ambiguity", "objectives.objective._scatter_add_pairs", "a private of the objectives"),
 ]
 
 

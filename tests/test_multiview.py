@@ -8,7 +8,7 @@ from md_classic.cli import main
 from md_classic.errors import InputError
 from md_classic.pipeline.fit import fit
 from md_classic.core.metrics import mpjpe
-from md_classic.objectives.objective import CorrespondenceObjective
+from md_classic.objectives import CorrespondenceObjective
 from md_classic.datasets.synthetic_rigs import make_rig_case, write_rig_glb
 from md_classic.testing import check_vjp
 

@@ -1,4 +1,4 @@
-"""The one objective protocol (md_classic.objectives.objective.Objective): keyword-only arguments, the
+"""The one objective protocol (md_classic.objectives.protocol.Objective): keyword-only arguments, the
 robust penalty passed per call, and drivers that leave the objective unchanged."""
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ import pytest
 from md_classic.core.basis import cosine_basis
 from md_classic.matching.correspond import UnitFrames, match_vertices
 from md_classic.models.njf import NJFModel
-from md_classic.objectives.objective import (CastingObjective, CorrespondenceObjective, Objective, ReferenceObjective,
+from md_classic.objectives import (CastingObjective, CorrespondenceObjective, Objective, ReferenceObjective,
                                              RefinementObjective, unit_features)
 from md_classic.optim.optimize import OptimizeOptions, SmoothOptions, minimize_frozen, minimize_smooth
 from md_classic.core.reproject import reproject_reference

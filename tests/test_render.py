@@ -2,7 +2,7 @@
 import numpy as np
 
 from helpers import OffsetModel, front_camera, icosphere, render_simple
-from md_classic.objectives.objective import ReferenceObjective, unit_features
+from md_classic.objectives import ReferenceObjective, unit_features
 from md_classic.core.render import cosine_distance
 from md_classic.core.reproject import reproject_reference
 

@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch", reason="torch not installed (validation ext
                                             "pip install torch==2.13.0")
 
 from md_classic.models.njf import NJFModel  # noqa: E402
-from md_classic.objectives.objective import ReferenceObjective, unit_features  # noqa: E402
+from md_classic.objectives import ReferenceObjective, unit_features  # noqa: E402
 from md_classic.core.raycast import ray_barycentrics  # noqa: E402
 from md_classic.reference.torch_objective import TorchObjective, rotvec_to_matrix  # noqa: E402
 from md_classic.core.reproject import reproject_reference  # noqa: E402

@@ -16,7 +16,7 @@ torch = pytest.importorskip("torch", reason="torch not installed (validation ext
 
 from md_classic.core.camera import camera_from_pytorch3d  # noqa: E402
 from md_classic.core.losses import LossWeights  # noqa: E402
-from md_classic.objectives.objective import unit_features  # noqa: E402
+from md_classic.objectives import unit_features  # noqa: E402
 from md_classic.reference.published import (published_layout, published_njf_mesh,  # noqa: E402
                                             tangent_projections)
 from md_classic.reference.torch_objective import (TorchObjective, published_camera,  # noqa: E402

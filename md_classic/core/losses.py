@@ -3,7 +3,7 @@ regularisers, the correspondence fit's priors and its robust reprojection loss.
 
 Weights and normalisations are the torch implementation's (``../shared/docs/REFERENCE.md``):
 means over the frames being optimised (the curriculum window) and over elements. The render
-term lives in :mod:`md_classic.objectives.objective` because it needs the face buffers.
+term lives in :mod:`md_classic.objectives.reference` because it needs the face buffers.
 """
 from __future__ import annotations
 

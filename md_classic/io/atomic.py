@@ -22,7 +22,7 @@ def _sibling_name(target: Path, tag: str) -> Path:
     return target.parent / f".{target.name}.{tag}-{secrets.token_hex(4)}"
 
 
-def _make_unique(target: Path, tag: str, make: Callable[[Path], object]):
+def make_unique(target: Path, tag: str, make: Callable[[Path], object]):
     """Create a fresh sibling of ``target`` with ``make``; retry on the rare name clash.
 
     Created with the ordinary os calls (not tempfile's 0600/0700 ones) so the result gets the
@@ -59,7 +59,7 @@ def _atomic_write(path: str | os.PathLike, write: Callable[[object], None]) -> P
     """Create a temp file next to ``path``, ``write(fileobj)`` into it, fsync, rename over."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp, fd = _make_unique(target, "tmp", _open_exclusive)
+    tmp, fd = make_unique(target, "tmp", _open_exclusive)
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)

@@ -42,12 +42,13 @@ _COMPONENT_DTYPES = {
     5126: np.float32,
 }
 _TYPE_SIZES = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
-_ARRAY_BUFFER = 34962
-_ELEMENT_ARRAY_BUFFER = 34963
+ARRAY_BUFFER = 34962  # bufferView.target of vertex attributes
+ELEMENT_ARRAY_BUFFER = 34963  # bufferView.target of indices
 _MODE_TRIANGLES = 4
 
 
-def _pad4(n: int) -> int:
+def pad4(n: int) -> int:
+    """``n`` rounded up to a multiple of 4 (glTF aligns buffer views and GLB chunks to 4 bytes)."""
     return (n + 3) & ~3
 
 
@@ -88,7 +89,7 @@ def corner_normals(vertices: np.ndarray, faces: np.ndarray, groups: np.ndarray, 
     return n
 
 
-class _BinBuilder:
+class BinBuilder:
     """Accumulates buffer views and accessors for one GLB binary chunk."""
 
     def __init__(self):
@@ -102,7 +103,7 @@ class _BinBuilder:
         """Append ``data`` (already in its storage dtype) as a buffer view + accessor; returns the accessor index."""
         raw = np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<"), copy=False).tobytes()
         # every view starts 4-byte aligned, which satisfies any component's alignment rule
-        pad = _pad4(self.size) - self.size
+        pad = pad4(self.size) - self.size
         if pad:
             self.parts.append(b"\x00" * pad)
             self.size += pad
@@ -128,7 +129,7 @@ class _BinBuilder:
 
     def blob(self) -> bytes:
         data = b"".join(self.parts)
-        return data + b"\x00" * (_pad4(len(data)) - len(data))
+        return data + b"\x00" * (pad4(len(data)) - len(data))
 
 
 def _check_animation(frames: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,35 +189,35 @@ def write_morph_glb(path: str | os.PathLike, frames: np.ndarray, faces: np.ndarr
     if primitives is None:
         primitives = [(np.arange(len(faces)), None)]
 
-    b = _BinBuilder()
+    b = BinBuilder()
     idx = []
     for rows, _ in primitives:
         # 65535 is the primitive-restart value for uint16, which glTF forbids as an index
         f = faces[np.asarray(rows, np.int64)]
         if N <= 65535:
-            idx.append(b.add(f.astype(np.uint16).ravel(), 5123, "SCALAR", _ELEMENT_ARRAY_BUFFER, min_max=True))
+            idx.append(b.add(f.astype(np.uint16).ravel(), 5123, "SCALAR", ELEMENT_ARRAY_BUFFER, min_max=True))
         else:
-            idx.append(b.add(f.astype(np.uint32).ravel(), 5125, "SCALAR", _ELEMENT_ARRAY_BUFFER, min_max=True))
+            idx.append(b.add(f.astype(np.uint32).ravel(), 5125, "SCALAR", ELEMENT_ARRAY_BUFFER, min_max=True))
 
     base = frames[0].astype(np.float32)
-    attributes = {"POSITION": b.add(base, 5126, "VEC3", _ARRAY_BUFFER, min_max=True)}
+    attributes = {"POSITION": b.add(base, 5126, "VEC3", ARRAY_BUFFER, min_max=True)}
     if normals:
         n0 = frame_normals(frames[0])
-        attributes["NORMAL"] = b.add(n0.astype(np.float32), 5126, "VEC3", _ARRAY_BUFFER)
+        attributes["NORMAL"] = b.add(n0.astype(np.float32), 5126, "VEC3", ARRAY_BUFFER)
     if texcoords is not None:
         tc = np.asarray(texcoords, np.float32)
         if tc.shape != (N, 2) or not np.all(np.isfinite(tc)):
             raise ValueError(f"texcoords must be finite [{N}, 2], got {list(tc.shape)}")
-        attributes["TEXCOORD_0"] = b.add(tc, 5126, "VEC2", _ARRAY_BUFFER)
+        attributes["TEXCOORD_0"] = b.add(tc, 5126, "VEC2", ARRAY_BUFFER)
 
     targets = []
     for l in range(L):
         # displacement from the *stored* base, so base + target reproduces frames[l] in float32
         disp = (frames[l] - base.astype(np.float64)).astype(np.float32)
-        target = {"POSITION": b.add(disp, 5126, "VEC3", _ARRAY_BUFFER, min_max=True)}
+        target = {"POSITION": b.add(disp, 5126, "VEC3", ARRAY_BUFFER, min_max=True)}
         if normals:
             dn = (frame_normals(frames[l]) - n0).astype(np.float32)
-            target["NORMAL"] = b.add(dn, 5126, "VEC3", _ARRAY_BUFFER)
+            target["NORMAL"] = b.add(dn, 5126, "VEC3", ARRAY_BUFFER)
         targets.append(target)
 
     times = (np.arange(L, dtype=np.float64) / fps).astype(np.float32)
@@ -274,7 +275,7 @@ def write_morph_glb(path: str | os.PathLike, frames: np.ndarray, faces: np.ndarr
     gltf["buffers"].append({"byteLength": len(bin_chunk)})
 
     json_bytes = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
-    json_bytes += b" " * (_pad4(len(json_bytes)) - len(json_bytes))
+    json_bytes += b" " * (pad4(len(json_bytes)) - len(json_bytes))
     total = 12 + 8 + len(json_bytes) + 8 + len(bin_chunk)
     out = b"".join([
         struct.pack("<III", GLB_MAGIC, GLB_VERSION, total),
@@ -329,7 +330,7 @@ def read_glb(path: str | os.PathLike) -> tuple[dict, bytes | None]:
             gltf = parse_json(path, body, "glTF JSON chunk", _MAX_JSON_DEPTH)
         elif ctype == CHUNK_BIN and bin_chunk is None:
             bin_chunk = body
-        pos += 8 + _pad4(clen)  # unknown chunk types are skipped, as the spec requires
+        pos += 8 + pad4(clen)  # unknown chunk types are skipped, as the spec requires
     if gltf is None:
         raise InputError(path, "GLB has no JSON chunk")
     _check_structure_of(path, gltf)

@@ -36,15 +36,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from md_classic.io.atomic import atomic_write_bytes
-from md_classic.io.gltf import (CHUNK_BIN, CHUNK_JSON, GLB_MAGIC, GLB_VERSION, _BinBuilder,
-                                _pad4, vertex_normals)
+from md_classic.io.gltf import (ARRAY_BUFFER, CHUNK_BIN, CHUNK_JSON, ELEMENT_ARRAY_BUFFER, GLB_MAGIC,
+                                GLB_VERSION, BinBuilder, pad4, vertex_normals)
 from md_classic.core.rotation import matrix_to_quaternion
 
 if TYPE_CHECKING:  # a type only: the writer reads an LBSModel's arrays (layer test allow-list)
     from md_classic.models.lbs import LBSModel
 
 _FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
-_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 _SHEAR_TOL = 1e-6  # off-diagonal part of S_init, relative to its largest entry
 
 
@@ -112,21 +111,21 @@ def write_lbs_glb(path: str | os.PathLike, model: LBSModel, faces: np.ndarray | 
         raise ValueError(f"fps must be positive, got {fps}")
     t0, q0, s0 = _rest_trs(model)
 
-    b = _BinBuilder()
+    b = BinBuilder()
     # 65535 is the primitive-restart value for uint16 indices, which glTF forbids
     big = N > 65535
     indices = b.add(F.astype(np.uint32 if big else np.uint16).ravel(), _UINT if big else _USHORT,
-                    "SCALAR", _ELEMENT_ARRAY_BUFFER, min_max=True)
-    attributes = {"POSITION": b.add(V.astype(np.float32), _FLOAT, "VEC3", _ARRAY_BUFFER, min_max=True),
+                    "SCALAR", ELEMENT_ARRAY_BUFFER, min_max=True)
+    attributes = {"POSITION": b.add(V.astype(np.float32), _FLOAT, "VEC3", ARRAY_BUFFER, min_max=True),
                   "NORMAL": b.add(vertex_normals(V, F).astype(np.float32), _FLOAT, "VEC3",
-                                  _ARRAY_BUFFER)}
+                                  ARRAY_BUFFER)}
     sj, sw = _influences(model)
     jtype, jdtype = (_UBYTE, np.uint8) if J <= 256 else (_USHORT, np.uint16)
     for s in range(sj.shape[1] // 4):
         cols = slice(4 * s, 4 * s + 4)
-        attributes[f"JOINTS_{s}"] = b.add(sj[:, cols].astype(jdtype), jtype, "VEC4", _ARRAY_BUFFER)
+        attributes[f"JOINTS_{s}"] = b.add(sj[:, cols].astype(jdtype), jtype, "VEC4", ARRAY_BUFFER)
         attributes[f"WEIGHTS_{s}"] = b.add(sw[:, cols].astype(np.float32), _FLOAT, "VEC4",
-                                           _ARRAY_BUFFER)
+                                           ARRAY_BUFFER)
     # MAT4 accessors are column-major
     ibm = b.add(np.ascontiguousarray(model.inverse_bind.transpose(0, 2, 1)).astype(np.float32),
                 _FLOAT, "MAT4")
@@ -181,7 +180,7 @@ def write_lbs_glb(path: str | os.PathLike, model: LBSModel, faces: np.ndarray | 
             # (its pose-feature function is whatever the model was built with).
             disp = model._forward(p)["v"] - V  # [L, N, 3]
             primitive["targets"] = [{"POSITION": b.add(disp[l].astype(np.float32), _FLOAT, "VEC3",
-                                                       _ARRAY_BUFFER, min_max=True)}
+                                                       ARRAY_BUFFER, min_max=True)}
                                     for l in range(L)]
             mesh["weights"] = [0.0] * L  # the bind pose carries no corrective
             mesh["extras"] = {"targetNames": [f"pose_corrective_{l:03d}" for l in range(L)]}
@@ -196,7 +195,7 @@ def write_lbs_glb(path: str | os.PathLike, model: LBSModel, faces: np.ndarray | 
     gltf["bufferViews"] = b.buffer_views
     gltf["accessors"] = b.accessors
     json_bytes = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
-    json_bytes += b" " * (_pad4(len(json_bytes)) - len(json_bytes))
+    json_bytes += b" " * (pad4(len(json_bytes)) - len(json_bytes))
     total = 12 + 8 + len(json_bytes) + 8 + len(bin_chunk)
     atomic_write_bytes(path, b"".join([
         struct.pack("<III", GLB_MAGIC, GLB_VERSION, total),

@@ -19,7 +19,8 @@ from .gltf import write_morph_glb
 from .mesh import save_obj
 
 
-def _json_default(o):
+def json_default(o):
+    """``json.dump(default=)`` for the report: numpy scalars and arrays as Python numbers and lists."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -128,5 +129,5 @@ def _write(result, out_dir, fps, preview, extra, force, inputs) -> None:
         if extra is not None:
             extra(tmp)
         with open(os.path.join(tmp, "report.json"), "w", encoding="utf-8") as fh:
-            json.dump(report, fh, indent=2, default=_json_default)
-        write_report_html(tmp, json.loads(json.dumps(report, default=_json_default)), still)
+            json.dump(report, fh, indent=2, default=json_default)
+        write_report_html(tmp, json.loads(json.dumps(report, default=json_default)), still)

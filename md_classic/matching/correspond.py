@@ -2,8 +2,8 @@
 
 Video-diffusion features are semantic: a point of the object keeps (roughly) its feature as it
 moves. So instead of descending the render loss, md_classic's default fit first *matches* each
-vertex into each frame and then fits the pose to those 2-D matches (``objective.py``,
-:class:`~md_classic.objectives.objective.CorrespondenceObjective`). Matching (per frame l):
+vertex into each frame and then fits the pose to those 2-D matches
+(:class:`~md_classic.objectives.correspondence.CorrespondenceObjective`). Matching (per frame l):
 
 1. score of vertex n at target pixel p = cos(a_n, t_p) over the whole feature map; because a_n
    is a bilinear mix of reference pixels, scores are computed once per reference footprint pixel
@@ -400,7 +400,7 @@ class FrameFeatures:
     X: [A, h*w] float32 raw features (the file's layout); norms: [h*w] float32 pixel norms. The
     candidate search reads a few thousand of a frame's pixels at full channels, so normalising
     the whole frame (a write of the [h*w, A] map) is skipped; :meth:`unit` and :meth:`rows` give
-    :func:`~md_classic.objectives.objective.unit_features`' numbers bit for bit, :meth:`project` its product
+    :func:`~md_classic.objectives.reference.unit_features`' numbers bit for bit, :meth:`project` its product
     with a basis up to rounding.
     """
 
@@ -445,7 +445,7 @@ class UnitFrames:
     ``unit_frames(l)`` -> [h*w, A] unit features of frame l; ``unit_frames.frame(l)`` -> its
     :class:`FrameFeatures` (normalised on demand). norms: optional [L, h*w] pixel norms already
     computed by another pass over the video (the reference objective's background term
-    computes them, :attr:`~md_classic.objectives.objective.ReferenceObjective.pixel_norms`).
+    computes them, :attr:`~md_classic.objectives.reference.ReferenceObjective.pixel_norms`).
     """
 
     def __init__(self, features: np.ndarray, norms: np.ndarray | None = None):

@@ -40,7 +40,7 @@ import numpy as np
 from ..core.camera import project
 from ..matching.correspond import Matches, reprojection_term
 from ..matching.lookalike import CANDIDATE_MARGIN, CANDIDATE_RADIUS
-from ..objectives.objective import CorrespondenceObjective, _gather_pairs, _scatter_add_pairs
+from ..objectives.correspondence import CorrespondenceObjective, gather_pairs, scatter_add_pairs
 
 # a second candidate at least ALT_RADIUS feature pixels from the first; ambiguous within ALT_MARGIN
 # (cosine): the default fit's own values (md_classic.matching.lookalike)
@@ -72,7 +72,7 @@ def candidate_pairs(matches: Matches, margin: float = ALT_MARGIN, rescue: bool =
 
 
 class CandidateCorrespondenceObjective(CorrespondenceObjective):
-    """:class:`~md_classic.objectives.objective.CorrespondenceObjective` with up to two targets per
+    """:class:`~md_classic.objectives.correspondence.CorrespondenceObjective` with up to two targets per
     (vertex, frame): the match term's residual is the distance to the nearer target at the
     current pose (a hard assignment re-made at every evaluation; the term is continuous, and
     smooth except where the two are equidistant).
@@ -106,7 +106,7 @@ class CandidateCorrespondenceObjective(CorrespondenceObjective):
             return super()._match_term(V, frames, grad, robust, gV, view)
         li, vi, tgt, wgt = self._window_matches(frames, view)
         alt, has = self._window_alternatives(frames)
-        pts = _gather_pairs(V, li, vi)
+        pts = gather_pairs(V, li, vi)
         cam = self.views[0][0]
         if has.any():
             uv, _ = project(pts, cam)
@@ -119,7 +119,7 @@ class CandidateCorrespondenceObjective(CorrespondenceObjective):
         if gV is None:
             gV = np.zeros_like(V, dtype=np.float64)
         g *= self.match_weight
-        _scatter_add_pairs(gV, li, vi, g)
+        scatter_add_pairs(gV, li, vi, g)
         return value, gV
 
     def distances(self, params: np.ndarray):

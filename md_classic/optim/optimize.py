@@ -21,7 +21,7 @@ from scipy.optimize import minimize
 
 from .._blas_threads import limit_blas_threads
 from ..core.basis import expand, expand_vjp
-from ..objectives.objective import CastingObjective, Objective
+from ..objectives import CastingObjective, Objective
 from ..progress import Progress
 
 # The drivers' clock for time limits and history times, read at call time (tests replace it

@@ -338,12 +338,12 @@ def write_feature_file(path, features: np.ndarray, metadata: dict) -> None:
     sibling renamed over ``path`` once complete)."""
     from pathlib import Path
 
-    from ..io.atomic import _make_unique
+    from ..io.atomic import make_unique
     from ..io.safetensors import save_safetensors
 
     target = Path(os.path.abspath(os.fspath(path)))
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp, _ = _make_unique(target, "tmp", lambda p: open(p, "x").close())
+    tmp, _ = make_unique(target, "tmp", lambda p: open(p, "x").close())
     try:
         save_safetensors(tmp, {"features": features}, metadata)
         os.replace(tmp, target)

@@ -25,15 +25,13 @@ from ..errors import InputError
 from ..core.losses import LossWeights
 from ..matching.correspond import COARSE_SIGMA, UnitFrames, match_two_scales, matches_from_tracks
 from ..io.tracks import load_tracks
-from ..objectives.objective import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
+from ..objectives import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
 from ..optim.optimize import SmoothOptions, minimize_frozen, minimize_smooth
 from ..matching.quality import frame_quality, plausibility
 from ..core.reproject import reproject_reference
 
-from ..config import (DEFAULT_NJF_HANDLES, OBJECTIVES, REPORT_SCHEMA_VERSION, RIG_ACCELERATION_GROUPS,  # noqa: F401
-                      RIG_ACCELERATION_WEIGHT, RIG_CORRESPONDENCE_DEPTH_WEIGHT, FitConfig, MatchingConfig,
-                      OptionWarning, resolve_backend)
-from ..models.build import MODELS, fitting_frame_camera
+from ..config import REPORT_SCHEMA_VERSION, RIG_ACCELERATION_GROUPS, FitConfig, MatchingConfig, OptionWarning
+from ..models.build import fitting_frame_camera
 
 
 @dataclass

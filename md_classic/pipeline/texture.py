@@ -87,7 +87,7 @@ def write_textured_glb(path, vertices: np.ndarray, faces: np.ndarray, corner_uv:
     between different UVs get their own), in face order. Returns {"vertices", "faces"}
     counts of the written primitive.
     """
-    from ..io.gltf import _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER, _BinBuilder, _pad4, vertex_normals
+    from ..io.gltf import ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER, BinBuilder, pad4, vertex_normals
 
     V = np.asarray(vertices, np.float64)
     F = np.asarray(faces, np.int64)
@@ -103,18 +103,18 @@ def write_textured_glb(path, vertices: np.ndarray, faces: np.ndarray, corner_uv:
     nrm = vertex_normals(V, F)[src].astype(np.float32)
     tex = uv32[first[order]]
 
-    b = _BinBuilder()
+    b = BinBuilder()
     n = len(pos)
     if n < 65535:
-        ind = b.add(idx.astype(np.uint16).ravel(), 5123, "SCALAR", _ELEMENT_ARRAY_BUFFER, min_max=True)
+        ind = b.add(idx.astype(np.uint16).ravel(), 5123, "SCALAR", ELEMENT_ARRAY_BUFFER, min_max=True)
     else:
-        ind = b.add(idx.astype(np.uint32).ravel(), 5125, "SCALAR", _ELEMENT_ARRAY_BUFFER, min_max=True)
-    attrs = {"POSITION": b.add(pos, 5126, "VEC3", _ARRAY_BUFFER, min_max=True),
-             "NORMAL": b.add(nrm, 5126, "VEC3", _ARRAY_BUFFER),
-             "TEXCOORD_0": b.add(tex, 5126, "VEC2", _ARRAY_BUFFER)}
+        ind = b.add(idx.astype(np.uint32).ravel(), 5125, "SCALAR", ELEMENT_ARRAY_BUFFER, min_max=True)
+    attrs = {"POSITION": b.add(pos, 5126, "VEC3", ARRAY_BUFFER, min_max=True),
+             "NORMAL": b.add(nrm, 5126, "VEC3", ARRAY_BUFFER),
+             "TEXCOORD_0": b.add(tex, 5126, "VEC2", ARRAY_BUFFER)}
     png = _png_bytes(texture)
     # the image's bufferView: no accessor, no target (glTF forbids a target on image views)
-    pad = _pad4(b.size) - b.size
+    pad = pad4(b.size) - b.size
     if pad:
         b.parts.append(b"\x00" * pad)
         b.size += pad
@@ -140,7 +140,7 @@ def write_textured_glb(path, vertices: np.ndarray, faces: np.ndarray, corner_uv:
         "accessors": b.accessors,
     }
     js = json.dumps(gltf, separators=(",", ":")).encode("utf-8")
-    js += b" " * (_pad4(len(js)) - len(js))
+    js += b" " * (pad4(len(js)) - len(js))
     total = 12 + 8 + len(js) + 8 + len(bin_chunk)
     data = b"".join([struct.pack("<III", 0x46546C67, 2, total), struct.pack("<II", len(js), 0x4E4F534A), js,
                      struct.pack("<II", len(bin_chunk), 0x004E4942), bin_chunk])

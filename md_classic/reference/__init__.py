@@ -16,7 +16,7 @@ each difference against a transcription of the published code):
   ``semantics="published"`` (default): regularisers over the published groups, depth in
   native units, start pose ``p_init="published"``, reference features reprojected in torch;
   ``semantics="md_classic"``: md_classic's groups and reference features, the same formula as
-  :class:`~md_classic.objectives.objective.ReferenceObjective` (the parity tests).
+  :class:`~md_classic.objectives.reference.ReferenceObjective` (the parity tests).
 * :mod:`.torch_optimizer` - the published optimiser: a time MLP, Adam, the growing-window
   curriculum, a fresh ray cast every iteration; ``layout="published"`` (default) or
   ``"contiguous"``, ``result="published"`` (one Adam step before the last update) or ``"final"``.

@@ -27,7 +27,7 @@ def _only(weights, term):
 def agreement(objective, points: dict, torch_objective=None, *, frames=None) -> dict:
     """Per point, term and parameter group: values and gradients of both implementations.
 
-    objective: :class:`md_classic.objectives.objective.ReferenceObjective` (anything with its
+    objective: :class:`md_classic.objectives.reference.ReferenceObjective` (anything with its
     ``value_and_grad(params, *, frames, casts, grad)``, ``cast``, ``weights`` and ``model``);
     points: {name: params [L, P]}; torch_objective: the torch twin (default:
     ``TorchObjective.from_objective(objective, semantics="md_classic")``, float64); frames: a

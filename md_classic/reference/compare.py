@@ -30,7 +30,6 @@ from typing import Callable
 
 import numpy as np
 
-from md_classic.core.camera import Camera
 from md_classic.errors import InputError
 
 TORCH_HINT = "pip install torch==2.13.0 (or: pip install -e '.[torch]')"
@@ -561,7 +560,7 @@ def compare(mesh, camera, features, config=None, *, gt_vertices=None, iters: int
     if out_json is not None:
         from md_classic.io.atomic import atomic_write_bytes
 
-        atomic_write_bytes(out_json, json.dumps(report, indent=2, default=_json_default).encode("utf-8"))
+        atomic_write_bytes(out_json, json.dumps(report, indent=2, default=json_default).encode("utf-8"))
     if out_png is not None:
         write_loss_plot(out_png, report)
     return report
@@ -569,7 +568,7 @@ def compare(mesh, camera, features, config=None, *, gt_vertices=None, iters: int
 
 # ----------------------------------------------------------------------------- output
 
-from ..io.outputs import _json_default  # noqa: E402  (one JSON encoder for every report)
+from ..io.outputs import json_default  # noqa: E402  (one JSON encoder for every report)
 
 
 _TERMS = ("render", "depth", "smooth", "fidelity", "jacobian")

@@ -1,6 +1,6 @@
 """The reference objective in torch autograd, independent of md_classic's hand-written VJPs.
 
-Same function as :class:`md_classic.objectives.objective.ReferenceObjective` (``../shared/docs/REFERENCE.md``),
+Same function as :class:`md_classic.objectives.reference.ReferenceObjective` (``../shared/docs/REFERENCE.md``),
 written the way the torch code computes it:
 
 * posing in torch: for NJF the Poisson solve (a dense Cholesky factor of the reduced cotangent
@@ -401,7 +401,7 @@ class TorchObjective:
     """The reference objective with torch autograd (mirrors ReferenceObjective's interface).
 
     model, camera (feature resolution), features [L, A, h, w], reference, reference_frame,
-    weights, backend: as :class:`md_classic.objectives.objective.ReferenceObjective`.
+    weights, backend: as :class:`md_classic.objectives.reference.ReferenceObjective`.
     pose: torch posing function (default :func:`pose_function`); dtype: torch dtype of the
     rendering and losses (float64 for validation, float32 to run like the torch code);
     full_image: compare the whole composited image per pixel, as the torch code (default), or
@@ -412,7 +412,7 @@ class TorchObjective:
     semantics: ``"published"`` (default): the regularisers average over the published
     parameter list (:mod:`.published`; ``kind`` names the body model, "smpl" / "smal" /
     "flame"), and the depth term is in the model's native units; ``"md_classic"``: over
-    md_classic's ``model.groups``, exactly as :class:`~md_classic.objectives.objective.ReferenceObjective`
+    md_classic's ``model.groups``, exactly as :class:`~md_classic.objectives.reference.ReferenceObjective`
     (for parity tests). p_init: the start pose, where the optimiser starts and the reference
     frame is reprojected: ``"published"`` (NJF: the tangent projections ``I - n n^T``; SMPL:
     the A-pose) or ``"identity"`` (md_classic's ``model.p_init``: identity Jacobians, zero
@@ -538,7 +538,7 @@ class TorchObjective:
     @classmethod
     def from_objective(cls, objective, pose: PoseFn | None = None, dtype=torch.float64,
                        full_image: bool = True, **options):
-        """The torch twin of a :class:`md_classic.objectives.objective.ReferenceObjective` (same inputs;
+        """The torch twin of a :class:`md_classic.objectives.reference.ReferenceObjective` (same inputs;
         ``options``: semantics, kind, p_init, reproject, camera_params as the constructor)."""
         return cls(objective.model, objective.camera, objective.features, objective.reference,
                    objective.reference_frame, objective.weights, objective.backend, pose, dtype,
@@ -756,7 +756,7 @@ class TorchObjective:
     def value_and_grad(self, params: np.ndarray, *, frames=None, casts=None, robust: str | None = None,
                        grad: bool = True):
         """numpy in/out twin of ReferenceObjective.value_and_grad (the keyword-only
-        :class:`~md_classic.objectives.objective.Objective` protocol; no robust term), gradient by autograd.
+        :class:`~md_classic.objectives.protocol.Objective` protocol; no robust term), gradient by autograd.
 
         Returns (value, gradient [L, P] (zero outside the window) or None, terms dict of floats).
         """
