@@ -54,14 +54,17 @@ def _video(V, faces, rest, cam, fs, channels, noise, seed=0, realism=None, sym_r
 
 
 def _realistic_video(V, faces, base, rest, cam, fs, realism, bg, noise, seed, sym_rest, labels):
-    from md_classic.datasets.synthetic import (dropout_fade, lateral_part, mirror_map, realistic_vertex_features,
-                                               symmetry_plane)
+    from md_classic.datasets.synthetic import (dropout_fade, first_frame_visible, lateral_part, mirror_map,
+                                               realistic_vertex_features, symmetry_plane)
 
     L, N = V.shape[:2]
     normal, offset, _ = symmetry_plane(sym_rest)
     mirror = mirror_map(sym_rest, normal, offset) if realism.share else None
     feats = realistic_vertex_features(base, rest, L, realism.share, realism.drift, mirror, seed=realism.seed)
-    fade = dropout_fade(L, lateral_part(sym_rest, normal, offset, labels=labels), N) if realism.dropout else None
+    fade = None
+    if realism.dropout:  # a part the camera sees in the first frame
+        seen = first_frame_visible(V, faces, cam, fs)
+        fade = dropout_fade(L, lateral_part(sym_rest, normal, offset, labels=labels, visible=seen), N)
     return render_feature_video(V, faces, feats, cam, fs, supersample=8, noise=noise, background=bg, seed=seed,
                                 fade=fade)
 

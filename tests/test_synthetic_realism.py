@@ -15,7 +15,8 @@ except ImportError:  # running from a checkout without an install
 
 from md_classic.core.rotation import axis_angle_to_matrix
 from md_classic.datasets.synthetic import (Realism, apply_turn, background_field, dropout_fade, feature_field,
-                                           lateral_part, limb_labels, make_case, make_creature_mesh, mirror_map,
+                                           first_frame_visible, lateral_part, limb_labels, make_case,
+                                           make_creature_mesh, mirror_map, realistic_video,
                                            realistic_vertex_features, render_feature_video, symmetry_plane,
                                            turn_frames)
 
@@ -134,6 +135,50 @@ def test_dropout_fades_one_lateral_part_for_a_few_frames(mesh):
     assert changed.any()
     cos_bg = np.sum(faded[l] * bg.transpose(2, 0, 1), 0)
     assert np.median(cos_bg[changed]) > np.median(np.sum(plain[l] * bg.transpose(2, 0, 1), 0)[changed])
+
+
+def test_dropout_part_is_one_the_camera_sees():
+    """The dropped part is centred on a seen vertex: the furthest from the plane on its side, or
+    on the other side when the camera sees none of this one; label groups mostly unseen are
+    skipped."""
+    V = np.array([[x, y, 0.0] for x in np.linspace(-1, 1, 9) for y in np.linspace(-1, 1, 5)])
+    n, off = np.array([1.0, 0.0, 0.0]), 0.0
+    everything = np.ones(len(V), bool)
+    np.testing.assert_array_equal(lateral_part(V, n, off, fraction=0.1, visible=everything),
+                                  lateral_part(V, n, off, fraction=0.1))
+    # part[0] is the part's centre (distance 0 to itself)
+    assert np.isclose(V[lateral_part(V, n, off, fraction=0.1)[0], 0], 1.0)  # unseen x = 1 edge ...
+    part = lateral_part(V, n, off, fraction=0.1, visible=V[:, 0] < 0.3)
+    assert np.isclose(V[part[0], 0], 0.25)  # ... the furthest seen vertex on the + side instead
+    part = lateral_part(V, n, off, fraction=0.1, visible=V[:, 0] < 0)
+    assert np.isclose(V[part[0], 0], -1.0) and np.all(V[part, 0] < 0)  # none seen there: the other side
+    labels = (V[:, 0] > 0.5).astype(int) + 2 * (V[:, 0] < -0.5)  # groups: right edge 1, left edge 2, middle 0
+    np.testing.assert_array_equal(np.unique(labels[lateral_part(V, n, off, labels=labels)]), [1])
+    seen = lateral_part(V, n, off, labels=labels, visible=V[:, 0] < 0.5)  # the right edge unseen
+    np.testing.assert_array_equal(np.unique(labels[seen]), [2])
+
+
+def test_dropout_changes_the_video_even_where_the_furthest_part_faces_away():
+    """Seen from the side of the symmetry plane opposite to the furthest part (as the benchmark's
+    tube is), the dropout still fades a part the camera sees: the video changes in the faded
+    frames (a fade of an unseen part would leave it unchanged and test nothing)."""
+    from md_classic.datasets.synthetic_rigs import look_at_camera
+
+    V, F = make_creature_mesh(16, 24)
+    n, off, _ = symmetry_plane(V)
+    c = V.mean(0)
+    cam = look_at_camera(c - 4.0 * np.linalg.norm(np.ptp(V, 0)) * n, c, (44, 80))
+    frames = np.repeat(V[None], 10, axis=0)
+    seen = first_frame_visible(frames, F, cam, (22, 40))
+    assert 0 < seen.mean() < 1
+    side = V @ n - off
+    assert not seen[np.argmax(side)]  # the old choice: the furthest vertex, facing away
+    base, bg = feature_field(V, 8, seed=1), background_field((22, 40), 8, seed=2)
+    kw = dict(noise=0.0, supersample=2)
+    plain = realistic_video(frames, F, base, V, cam, (22, 40), Realism(share=1.0), bg, **kw)
+    faded = realistic_video(frames, F, base, V, cam, (22, 40), Realism(share=1.0, dropout=True), bg, **kw)
+    fade_frames = np.flatnonzero(np.abs(faded - plain).reshape(10, -1).max(axis=1) > 1e-4)
+    assert len(fade_frames) >= 3 and fade_frames.min() > 0
 
 
 def test_limb_labels_pick_a_chain_of_a_rig():

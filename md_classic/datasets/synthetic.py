@@ -403,28 +403,47 @@ def apply_turn(frames: np.ndarray, joints: np.ndarray | None = None, up=(0.0, 1.
 
 
 def lateral_part(vertices: np.ndarray, normal: np.ndarray, offset: float, fraction: float = 0.08,
-                 labels: np.ndarray | None = None) -> np.ndarray:
+                 labels: np.ndarray | None = None, visible: np.ndarray | None = None) -> np.ndarray:
     """Vertex indices of one limb-like part on one side of the symmetry plane (for dropout).
 
     With ``labels`` [N] (e.g. each vertex's dominant skin joint's limb), the label group of
     3-25% of the vertices lying furthest from the plane on average; else the ``fraction`` of
-    vertices nearest to the vertex furthest from the plane.
+    vertices nearest to the vertex furthest from the plane. ``visible`` [N] bool (the vertices
+    the camera sees in the first frame): a label group counts only when at least 10% of it is
+    seen, and the part is centred on the furthest seen vertex (on the other side of the plane if
+    none is seen on this one): a part the camera does not see changes no feature when it fades
+    (the procedural tube's furthest part faces away from the camera).
     """
     v = np.asarray(vertices, np.float64)
     side = v @ normal - offset
+    seen = np.ones(len(v), bool) if visible is None else np.asarray(visible, bool)
     if labels is not None:
         best, best_d = None, -1.0
         for g in np.unique(labels):
             idx = np.flatnonzero(labels == g)
-            if 0.03 * len(v) <= len(idx) <= 0.25 * len(v):
+            if 0.03 * len(v) <= len(idx) <= 0.25 * len(v) and seen[idx].mean() >= 0.1:
                 d = float(np.mean(side[idx]))
                 if d > best_d:
                     best, best_d = idx, d
         if best is not None:
             return best
-    far = int(np.argmax(side))
+    cand = np.flatnonzero(seen & (side > 0))
+    if len(cand) == 0:
+        cand = np.flatnonzero(seen) if seen.any() else np.arange(len(v))
+        far = int(cand[np.argmax(np.abs(side[cand]))])
+    else:
+        far = int(cand[np.argmax(side[cand])])
     dist = np.linalg.norm(v - v[far], axis=1)
     return np.argsort(dist)[:max(1, int(fraction * len(v)))]
+
+
+def first_frame_visible(frames: np.ndarray, faces: np.ndarray, camera: Camera, feature_size: tuple[int, int]) -> np.ndarray:
+    """[N] bool: the vertices of ``frames[0]`` [N, 3] (of [L, N, 3]) that own a pixel of the feature
+    map (``camera`` rescaled to ``feature_size``; :func:`~md_classic.core.raycast.seen_vertices`)."""
+    from ..core.raycast import seen_vertices
+
+    return seen_vertices(np.asarray(frames)[:1], faces, camera.scaled(tuple(int(x) for x in feature_size)),
+                         "open3d")[0]
 
 
 def limb_labels(parents: np.ndarray, skin_joints: np.ndarray, skin_weights: np.ndarray) -> np.ndarray:
@@ -465,7 +484,8 @@ def realistic_video(frames: np.ndarray, faces: np.ndarray, base_features: np.nda
                                       mirror, seed=realism.seed)
     fade = None
     if realism.dropout:
-        fade = dropout_fade(L, lateral_part(rest_vertices, normal, offset, labels=labels), N)
+        seen = first_frame_visible(frames, faces, camera, feature_size)
+        fade = dropout_fade(L, lateral_part(rest_vertices, normal, offset, labels=labels, visible=seen), N)
     return render_feature_video(frames, faces, feats, camera, feature_size, supersample=supersample,
                                 noise=noise, background=background, seed=seed, fade=fade)
 
