@@ -529,12 +529,13 @@ def write_realism_docs(results, stem: str, how: str, share: float, drift: float,
     import _report  # benchmarks/_report.py
 
     docs = Path(__file__).resolve().parents[1] / "docs"
+    commit = _report.git_commit()  # before writing: the files written here are not the code measured
     if json_too:
         with open(docs / f"{stem}.json", "w") as fh:
             json.dump(results, fh, indent=2)
     with open(docs / f"{stem}.md", "w") as fh:
         fh.write(f"# Pose fitting on realistic features\n\n{datetime.date.today().isoformat()}, commit "
-                 f"{_report.git_commit()}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
+                 f"{commit}, {how}\n\nMPJPE (rigs) or PVE (NJF) over the static first frame's; unique = the "
                  f"generator's unique features; realistic = mirror sharing {share}, drift {drift}; coarse, "
                  f"dropout, turn = realistic plus that.\n\n{realism_table(results)}\n\n```\n"
                  f"{quality_verdict(results if verdict_rows is None else verdict_rows)}\n```\n")
