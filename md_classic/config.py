@@ -67,6 +67,7 @@ DEFAULT_NJF_HANDLES = 32  # benchmarks/pose_fitting.py NJF cases: 16-256 measure
 RIG_ACCELERATION_WEIGHT = 0.4
 RIG_ACCELERATION_GROUPS = ("body_pose",)
 COARSE_SIGMA = 0.7  # md_classic.matching.correspond.COARSE_SIGMA (tested equal)
+NOISY_SHARE = 0.3  # md_classic.matching.correspond.NOISY_SHARE (tested equal)
 REPORT_SCHEMA_VERSION = 2  # report.json (docs/report.md); 1 = the unversioned layout before it
 
 
@@ -125,7 +126,7 @@ def _check_int(value, key, flag, lo, allow_none=False, what=""):
     return int(v)
 
 
-def _check_float(value, key, flag, lo=None, positive=False, allow_none=False, what=""):
+def _check_float(value, key, flag, lo=None, positive=False, allow_none=False, what="", hi=None):
     if value is None and allow_none:
         return None
     try:
@@ -138,6 +139,8 @@ def _check_float(value, key, flag, lo=None, positive=False, allow_none=False, wh
         _fail(key, flag, f"must be > 0{what}, got {value!r}")
     if lo is not None and x < lo:
         _fail(key, flag, f"must be >= {lo:g}{what}, got {value!r}")
+    if hi is not None and x > hi:
+        _fail(key, flag, f"must be <= {hi:g}{what}, got {value!r}")
     return x
 
 
@@ -309,9 +312,14 @@ class MatchingConfig(_Group):
                               type=float, metavar="SIGMA")
     channels: int | None = option(None, "match in the top N principal directions of the reference features "
                                         "(faster at high channel counts; off by default)", type=int, metavar="N")
+    noisy_share: float = option(NOISY_SHARE, "noisy features: where the fine and the coarse matches lie over 2 "
+                                             "feature pixels apart on more than SHARE of the pairs both found, "
+                                             "those pairs are dropped (1 = never)", type=float, metavar="SHARE")
 
     def __post_init__(self):
         _check_choice(self.search, *self._where("search"), MATCH_SEARCHES)
+        self._set("noisy_share", _check_float(self.noisy_share, *self._where("noisy_share"), lo=0.0, hi=1.0,
+                                              what=" (a share; 1 = never)"))
         self._set("smoothing", _check_float(self.smoothing, *self._where("smoothing"), lo=0.0,
                                             what=" feature pixels (0 = off)"))
         self._set("channels", _check_int(self.channels, *self._where("channels"), 1, allow_none=True))

@@ -86,10 +86,11 @@ def test_every_option_has_a_flag_and_a_keyword(capsys):
 
 
 def test_constants_agree_with_the_modules_that_use_them():
-    from md_classic.matching.correspond import COARSE_SIGMA, ROBUST
+    from md_classic.matching.correspond import COARSE_SIGMA, NOISY_SHARE, ROBUST
 
     assert set(C.ROBUST_PENALTIES) == set(ROBUST)
     assert C.COARSE_SIGMA == COARSE_SIGMA
+    assert C.NOISY_SHARE == NOISY_SHARE
     from md_classic.models.build import MODELS
 
     assert C.MODELS == MODELS

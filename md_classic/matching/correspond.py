@@ -49,6 +49,10 @@ class Matches:
     # feature pixels from the first, [L, n, 2], and its cosine [L, n]; None when not searched
     alt_uv: np.ndarray | None = None
     alt_cos: np.ndarray | None = None
+    # two-scale matching (match_two_scales): {"disagreement": share of the (frame, vertex) pairs
+    # both scales matched where they lie more than DISAGREE_PX apart, "noisy": whether the fine
+    # matches that disagree were dropped}; None for one scale or supplied tracks
+    scales: dict | None = None
 
     def subset(self, rows: np.ndarray) -> "Matches":
         """The matches of the vertices among ``rows`` [n'] (mesh indices), renumbered to their
@@ -60,7 +64,7 @@ class Matches:
         return Matches(pos[self.vertices[keep]], self.uv[:, keep], self.weight[:, keep], self.cos[:, keep],
                        self.fb_error[:, keep], self.reference_uv[keep],
                        None if self.alt_uv is None else self.alt_uv[:, keep],
-                       None if self.alt_cos is None else self.alt_cos[:, keep])
+                       None if self.alt_cos is None else self.alt_cos[:, keep], self.scales)
 
     def ambiguous(self, margin: float) -> np.ndarray:
         """[L, n] bool: where the second candidate (``alt_cos``, needs alternatives) scores within
@@ -477,6 +481,16 @@ def _frame_reader(unit_frames):
 
 COARSE_SIGMA = 0.7  # feature pixels: the coarse scale's Gaussian (benchmarks/pose_fitting.py, README)
 COARSE_WEIGHT = 0.5  # confidence factor of a coarse match used where the fine one failed
+# Noisy features: a fine and a coarse match of the same vertex and frame "disagree" when more
+# than DISAGREE_PX feature pixels apart. Where they disagree on more than NOISY_SHARE of the
+# pairs both scales matched (outside the reference frame), the fine scale is taken as
+# noise-dominated and its disagreeing matches are dropped. Measured (benchmark cases, seed 0,
+# docs/issue14_realistic_features.md): the share is 0.00-0.23 at noise 0.02 (unique, realistic,
+# coarse features), 0.07-0.48 with unique and 0.25-0.61 with realistic features at noise 0.1;
+# on the procedural tube at noise 0.1 with mirror-shared features 66% of the accepted fine
+# matches lie over 2 pixels from the truth against 27% of the coarse ones.
+DISAGREE_PX = 2.0
+NOISY_SHARE = 0.3
 COARSE_CHANNELS = 32  # above this many channels the coarse scale works in the top principal directions
 
 
@@ -509,17 +523,34 @@ class SmoothedFrames:
         return GivenUnitFrame(smooth_unit_features(T, self.size, self.sigma))
 
 
-def fuse_matches(fine: Matches, coarse: Matches, coarse_weight: float = COARSE_WEIGHT) -> Matches:
+def scale_disagreement(fine: Matches, coarse: Matches, reference_frame: int,
+                       disagree_px: float = DISAGREE_PX) -> tuple[float, np.ndarray]:
+    """(share, disagree [L, n] bool): where both scales' matches passed their checks and lie more
+    than ``disagree_px`` feature pixels apart, and that share of the pairs both matched outside
+    the reference frame (0 when there are none)."""
+    both = (fine.weight > 0) & (coarse.weight > 0)
+    disagree = both & (np.linalg.norm(fine.uv - coarse.uv, axis=-1) > float(disagree_px))
+    others = np.arange(both.shape[0]) != int(reference_frame)
+    n = int(both[others].sum())
+    return (float(disagree[others].sum()) / n if n else 0.0), disagree
+
+
+def fuse_matches(fine: Matches, coarse: Matches, coarse_weight: float = COARSE_WEIGHT,
+                 drop: np.ndarray | None = None) -> Matches:
     """One match per vertex and frame from two scales of the same vertices: the fine match where
     it passed its check, else the coarse match, its weight scaled by ``coarse_weight``, where that
-    passed; else none. (Replacing fine matches that disagree with the coarse one as well helped
-    at 88x160 features but hurt at 44x80, where the coarse scale blurs thin parts away; README.)"""
+    passed; else none. ``drop`` [L, n] bool: pairs that get no match at all (the disagreeing pairs
+    of noisy features, :func:`match_two_scales`). (Replacing fine matches that disagree with the
+    coarse one as well helped at 88x160 features but hurt at 44x80, where the coarse scale blurs
+    thin parts away; README.)"""
     if not np.array_equal(fine.vertices, coarse.vertices):
         raise ValueError("fuse_matches needs matches of the same vertices")
     use_fine = fine.weight > 0
     use_coarse = ~use_fine & (coarse.weight > 0)
     uv = np.where(use_fine[..., None], fine.uv, coarse.uv)
     weight = np.where(use_fine, fine.weight, np.where(use_coarse, coarse_weight * coarse.weight, 0.0))
+    if drop is not None:
+        weight = np.where(np.asarray(drop, bool), 0.0, weight)
     pick = lambda a, b: np.where(use_fine, a, b)  # noqa: E731
     alt_uv = alt_cos = None
     if fine.alt_uv is not None and coarse.alt_uv is not None:  # the second candidate of the same scale
@@ -532,7 +563,8 @@ def fuse_matches(fine: Matches, coarse: Matches, coarse_weight: float = COARSE_W
 
 def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, unit_frames,
                      reference_frame: int, *, sigma: float = COARSE_SIGMA,
-                     coarse_weight: float = COARSE_WEIGHT, **match_kw) -> Matches:
+                     coarse_weight: float = COARSE_WEIGHT, noisy_share: float = NOISY_SHARE,
+                     **match_kw) -> Matches:
     """:func:`match_vertices` on the features as given (fine) and on the features smoothed over
     the image by a Gaussian of ``sigma`` feature pixels (coarse), fused by :func:`fuse_matches`.
 
@@ -541,6 +573,12 @@ def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, 
     blurs thin parts and edges, so coarse matches only fill in where the fine ones failed.
     Above ``COARSE_CHANNELS`` channels the coarse scale matches in the reference frame's top
     ``COARSE_CHANNELS`` principal directions. ``sigma`` <= 0 gives the fine matches alone.
+
+    Noisy features: where the two scales disagree (:func:`scale_disagreement`) on more than
+    ``noisy_share`` of the pairs both matched, the disagreeing pairs are dropped (1 = never):
+    with noise the fine scale's confident peaks land far off while the smoothed features still
+    find the place (procedural tube, noise 0.1, mirror-shared features: 0.580 -> 0.338 of the
+    static error). The result's ``scales`` records the share and whether it was applied.
     """
     fine = match_vertices(vertices, visible, camera, unit_frames, reference_frame, **match_kw)
     if sigma is None or sigma <= 0:
@@ -553,7 +591,10 @@ def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, 
     coarse_kw = {k: v for k, v in match_kw.items() if k != "channels"}
     coarse = match_vertices(vertices, visible, camera, SmoothedFrames(unit_frames, (h, w), sigma, basis),
                             reference_frame, **coarse_kw)
-    return fuse_matches(fine, coarse, coarse_weight)
+    share, disagree = scale_disagreement(fine, coarse, reference_frame)
+    noisy = share > float(noisy_share)
+    fused = fuse_matches(fine, coarse, coarse_weight, drop=disagree if noisy else None)
+    return replace(fused, scales={"disagreement": share, "noisy": bool(noisy)})
 
 
 # The robust reprojection loss moved to md_classic.core.losses (a pure core loss, not matching);

@@ -23,7 +23,7 @@ from ..core.basis import cosine_basis
 from ..core.camera import Camera, load_camera
 from ..errors import InputError
 from ..core.losses import LossWeights
-from ..matching.correspond import COARSE_SIGMA, UnitFrames, match_two_scales, matches_from_tracks
+from ..matching.correspond import COARSE_SIGMA, NOISY_SHARE, UnitFrames, match_two_scales, matches_from_tracks
 from ..io.tracks import load_tracks
 from ..objectives import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
 from ..optim.optimize import SmoothOptions, minimize_frozen, minimize_smooth
@@ -96,6 +96,9 @@ class FitResult:
     objective: str = "correspondence"
     config: FitConfig | None = None
     match_stats: list = field(default_factory=list)
+    # two-scale matching: {disagreement, noisy} (md_classic.matching.correspond.match_two_scales);
+    # None with supplied tracks
+    match_scales: dict | None = None
     quality: dict = field(default_factory=dict)
     correspondence: CorrespondenceRecord | None = None
     refinement_terms: dict | None = None
@@ -124,6 +127,8 @@ class FitResult:
             out["tracks"] = dict(self.tracks)
         elif cfg is not None:
             out["match_smoothing"] = float(cfg.matching.smoothing)
+        if self.match_scales is not None:
+            out["match_scales"] = dict(self.match_scales)
         if self.view_match_stats:
             out["views"] = 1 + len(self.view_match_stats)
             out["view_match_stats"] = self.view_match_stats
@@ -369,7 +374,7 @@ class ExtraView:
 
 def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: str = "embreex",
                match_channels=None, match_search: str = "candidates",
-               match_smoothing: float = COARSE_SIGMA) -> ExtraView:
+               match_smoothing: float = COARSE_SIGMA, match_noisy_share: float = NOISY_SHARE) -> ExtraView:
     """Load and check a further view (camera, features) of the problem's motion, reproject its
     reference frame and match the vertices it sees into its frames."""
     _, _, _, cam_video, normalise, camera_name, feats, features_name = \
@@ -386,7 +391,8 @@ def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: 
     reference = _reproject_view(built.model, feats, ref_frame, cam_video, backend, camera_name)
     cam_feat = cam_video.scaled((h, w))
     matches = match_two_scales(built.model.rest_vertices, reference.visible_vertices, cam_feat, UnitFrames(feats),
-                               ref_frame, sigma=match_smoothing, channels=match_channels, search=match_search)
+                               ref_frame, sigma=match_smoothing, channels=match_channels, search=match_search,
+                               noisy_share=match_noisy_share)
     return ExtraView(cam_feat, reference, matches, camera_name, features_name)
 
 
@@ -514,7 +520,8 @@ def setup(mesh, camera, features, config: FitConfig | None = None, *, views=None
     if tracks is not None and cfg.matching != MatchingConfig():
         import warnings
 
-        warnings.warn("the matching options (match_search, match_smoothing, match_channels) are ignored: "
+        warnings.warn("the matching options (match_search, match_smoothing, match_channels, match_noisy_share) "
+                      "are ignored: "
                       "the tracks replace the feature matching", OptionWarning, stacklevel=2)
     prob = load_problem(mesh, camera, features, cfg)
     match(prob, views=views, tracks=tracks)
@@ -552,7 +559,11 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
                                         prob.reference.visible_vertices, prob.camera,
                                         UnitFrames(prob.features, prob.objective.pixel_norms), prob.reference_frame,
                                         sigma=mc.smoothing, channels=mc.channels, search=mc.search,
-                                        **alternatives)
+                                        noisy_share=mc.noisy_share, **alternatives)
+        scales = prob.matches.scales
+        if scales is not None and scales["noisy"]:
+            _say(cfg, f"the features look noisy: the fine and the coarse matches disagree on "
+                      f"{100 * scales['disagreement']:.0f}% of the pairs both found; those pairs are dropped")
         if tracked:
             share = prob.lookalike["lookalike_share"]
             _say(cfg, ("distant parts look alike" if share is None else
@@ -561,7 +572,8 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
                    "each frame shows")
             prob.matches, prob.lookalike["switched_share"] = track_candidates(prob.matches, prob.reference_frame)
     prob.views = [setup_view(prob, c, f, image_size=cfg.model.image_size, backend=cfg.backend,
-                             match_channels=mc.channels, match_search=mc.search, match_smoothing=mc.smoothing)
+                             match_channels=mc.channels, match_search=mc.search, match_smoothing=mc.smoothing,
+                             match_noisy_share=mc.noisy_share)
                   for c, f in views]
     prob.timings["matching"] = time.perf_counter() - t
     return prob
@@ -800,7 +812,7 @@ def _finalise(prob: FitProblem, res, record, refinement_terms) -> FitResult:
         param_groups=[{"name": g.name, "start": g.start, "stop": g.stop} for g in anim.groups],
         joints=None if built.joints is None else built.joints(res.params).astype(np.float32),
         joint_names=built.joint_names, objective=cfg.objective, config=cfg,
-        match_stats=prob.matches.stats(), quality=quality, correspondence=record,
+        match_stats=prob.matches.stats(), match_scales=prob.matches.scales, quality=quality, correspondence=record,
         refinement_terms=refinement_terms, tracks=prob.tracks,
         view_match_stats=[v.matches.stats() for v in prob.views], export=built.export,
         output_mesh=prob.output_mesh, feature_colours=_feature_colours(prob),
