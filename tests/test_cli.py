@@ -281,3 +281,18 @@ def test_match_smoothing_option(inputs, tmp_path, capsys):
         assert run(base + ["--out", tmp_path / sigma, "--match-smoothing", sigma]) == 0
         assert json.loads((tmp_path / sigma / "report.json").read_text())["match_smoothing"] == float(sigma)
     _assert_rejected(base + ["--match-smoothing", "-1"], tmp_path / "bad", capsys, "match_smoothing must be >= 0")
+
+
+def test_match_noisy_share_option(inputs, tmp_path, capsys):
+    """--match-noisy-share SHARE: the report says how much the two scales disagreed and whether
+    the pairs were dropped (1 = never); a share outside [0, 1] or not a number is an input error."""
+    case, p = inputs
+    base = _fit_command(p)
+    for share, noisy in (("1", False), ("0", True)):
+        out = tmp_path / f"s{share}"
+        assert run(base + ["--out", out, "--match-noisy-share", share]) == 0
+        scales = json.loads((out / "report.json").read_text())["match_scales"]
+        assert scales["noisy"] is (noisy and scales["disagreement"] > 0)
+        assert 0.0 <= scales["disagreement"] <= 1.0
+    _assert_rejected(base + ["--match-noisy-share", "1.5"], tmp_path / "bad", capsys, "match_noisy_share must be <= 1")
+    _assert_rejected(base + ["--match-noisy-share", "nan"], tmp_path / "bad2", capsys, "match_noisy_share must be a finite")

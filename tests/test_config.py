@@ -49,9 +49,9 @@ SAME = [
      {"smooth_options": SmoothOptions(schedule=(("huber", 40),), time_limit=12, ftol=1e-9)}),
     (["--basis", "5", "--image-size", "352x640", "--reference-frame", "2", "--fit-vertices", "0",
       "--match-search", "exact", "--match-smoothing", "0", "--match-channels", "4", "--njf-handles", "8",
-      "--backend", "open3d", "--fps", "12", "--no-preview", "--quiet", "--strict"],
+      "--match-noisy-share", "1", "--backend", "open3d", "--fps", "12", "--no-preview", "--quiet", "--strict"],
      {"n_basis": 5, "image_size": (352, 640), "reference_frame": 2, "fit_vertices": None,
-      "match_search": "exact", "match_smoothing": 0.0, "match_channels": 4, "njf_handles": 8,
+      "match_search": "exact", "match_smoothing": 0.0, "match_channels": 4, "njf_handles": 8, "match_noisy_share": 1.0,
       "backend": "open3d", "fps": 12.0, "preview": False, "progress": False, "strict": True}),
     (["--model", "smpl", "--betas", "0.5,-1"], {"model": "smpl", "betas": np.array([0.5, -1.0])}),
 ]

@@ -3,8 +3,9 @@ import numpy as np
 import pytest
 
 from md_classic.core.camera import project
-from md_classic.matching.correspond import (Matches, SmoothedFrames, UnitFrames, fuse_matches, geman_mcclure, huber, l2,
-                                            match_two_scales, match_vertices, reprojection_loss, reprojection_loss_vjp,
+from md_classic.matching.correspond import (NOISY_SHARE, Matches, SmoothedFrames, UnitFrames, fuse_matches,
+                                            geman_mcclure, huber, l2, match_two_scales, match_vertices,
+                                            reprojection_loss, reprojection_loss_vjp, scale_disagreement,
                                             smooth_unit_features)
 from md_classic.core.reproject import reproject_reference
 from md_classic.objectives import unit_features
@@ -297,6 +298,50 @@ def test_two_scales_beat_one_on_noisy_features():
     assert np.array_equal(two.uv[passed], one.uv[passed])  # passing fine matches are kept as they are
     off = match_two_scales(noisy.vertices, vis, cam, frames, 0, sigma=0.0)
     assert np.array_equal(off.uv, one.uv) and np.array_equal(off.weight, one.weight)
+
+
+def test_scale_disagreement_and_the_dropped_pairs():
+    L, n = 3, 4
+    base = dict(vertices=np.arange(n), cos=np.ones((L, n)), fb_error=np.zeros((L, n)),
+                reference_uv=np.zeros((n, 2)))
+    fine_uv = np.zeros((L, n, 2))
+    coarse_uv = fine_uv.copy()
+    coarse_uv[:, 0] = [3.0, 0.0]  # vertex 0: 3 px apart in every frame
+    coarse_uv[:, 1] = [1.5, 0.0]  # vertex 1: within DISAGREE_PX
+    w = np.ones((L, n))
+    w[2, 3] = 0.0  # vertex 3 unmatched at fine scale in frame 2
+    fine, coarse = Matches(uv=fine_uv, weight=w, **base), Matches(uv=coarse_uv, weight=np.ones((L, n)), **base)
+    share, disagree = scale_disagreement(fine, coarse, reference_frame=0)
+    assert share == pytest.approx(2 / 7)  # frames 1-2: 7 pairs both matched, vertex 0 twice apart
+    assert disagree[:, 0].all() and not disagree[:, 1:].any()  # the reference frame counted in the mask only
+    m = fuse_matches(fine, coarse, coarse_weight=0.5, drop=disagree)
+    assert np.all(m.weight[:, 0] == 0) and np.all(m.weight[:, 1:3] == 1) and m.weight[2, 3] == 0.5
+
+
+def test_noisy_features_drop_the_pairs_the_two_scales_disagree_on():
+    """Mirror-shared features with strong noise: many confident fine matches land far off, so the
+    two scales disagree on many pairs; those pairs are dropped, which leaves fewer bad matches.
+    Clean features: nothing is dropped and the matches are those of noisy_share=1."""
+    from md_classic.datasets.synthetic import Realism
+
+    noisy = make_case(n_frames=5, feature_size=(44, 80), n_channels=32, noise=0.15, amplitude=1.2,
+                      realism=Realism(share=1.0))
+    vis, cam, frames = _setup(noisy)
+    kept_all = match_two_scales(noisy.vertices, vis, cam, frames, 0, noisy_share=1.0)
+    dropped = match_two_scales(noisy.vertices, vis, cam, frames, 0)
+    assert not kept_all.scales["noisy"] and dropped.scales["noisy"]
+    assert dropped.scales["disagreement"] == kept_all.scales["disagreement"] > NOISY_SHARE
+    gone = (kept_all.weight > 0) & (dropped.weight == 0)
+    assert gone.any() and not ((dropped.weight > 0) & (kept_all.weight == 0)).any()
+    np.testing.assert_array_equal(dropped.uv, kept_all.uv)  # the kept pairs are untouched
+    bad = lambda m: np.mean(_match_errors(noisy, m) > 2.0)  # noqa: E731
+    assert bad(dropped) < bad(kept_all), (bad(dropped), bad(kept_all))
+    clean = make_case(n_frames=5, feature_size=(44, 80), n_channels=32, noise=0.0, amplitude=1.2)
+    vis, cam, frames = _setup(clean)
+    a = match_two_scales(clean.vertices, vis, cam, frames, 0)
+    b = match_two_scales(clean.vertices, vis, cam, frames, 0, noisy_share=1.0)
+    assert not a.scales["noisy"] and a.scales["disagreement"] < NOISY_SHARE
+    np.testing.assert_array_equal(a.weight, b.weight)
 
 
 def test_two_scales_at_many_channels_match_in_principal_directions(case):
