@@ -484,11 +484,12 @@ COARSE_WEIGHT = 0.5  # confidence factor of a coarse match used where the fine o
 # Noisy features: a fine and a coarse match of the same vertex and frame "disagree" when more
 # than DISAGREE_PX feature pixels apart. Where they disagree on more than NOISY_SHARE of the
 # pairs both scales matched (outside the reference frame), the fine scale is taken as
-# noise-dominated and its disagreeing matches are dropped. Measured (benchmark cases, seed 0,
-# docs/issue14_realistic_features.md): the share is 0.00-0.23 at noise 0.02 (unique, realistic,
-# coarse features), 0.07-0.48 with unique and 0.25-0.61 with realistic features at noise 0.1;
-# on the procedural tube at noise 0.1 with mirror-shared features 66% of the accepted fine
-# matches lie over 2 pixels from the truth against 27% of the coarse ones.
+# noise-dominated and its disagreeing matches are dropped. Measured (benchmark cases,
+# docs/issue14_realistic_features.md): the share is at most 0.26 at noise 0.02 (104 set-ups:
+# every case, feature variant and drift seed, so none of them changes), 0.07-0.48 with unique
+# and 0.25-0.61 with realistic features at noise 0.1 (seed 0); on the procedural tube at noise
+# 0.1 with mirror-shared features 66% of the accepted fine matches lie over 2 pixels from the
+# truth against 27% of the coarse ones.
 DISAGREE_PX = 2.0
 NOISY_SHARE = 0.3
 COARSE_CHANNELS = 32  # above this many channels the coarse scale works in the top principal directions
@@ -577,8 +578,11 @@ def match_two_scales(vertices: np.ndarray, visible: np.ndarray, camera: Camera, 
     Noisy features: where the two scales disagree (:func:`scale_disagreement`) on more than
     ``noisy_share`` of the pairs both matched, the disagreeing pairs are dropped (1 = never):
     with noise the fine scale's confident peaks land far off while the smoothed features still
-    find the place (procedural tube, noise 0.1, mirror-shared features: 0.580 -> 0.338 of the
-    static error). The result's ``scales`` records the share and whether it was applied.
+    find the place. At noise 0.1 over the benchmark's cases and drift seeds the fits without the
+    rule are 2.6% worse (geometric mean of 32; 14 worse, 5 better; the procedural tube with
+    mirror-shared features 0.580 -> 0.338 of the static error on one seed, still 0.7-0.8 on the
+    others; docs/results/compare_noisy_share_off_noise01.md). The result's ``scales`` records
+    the share and whether the rule applied.
     """
     fine = match_vertices(vertices, visible, camera, unit_frames, reference_frame, **match_kw)
     if sigma is None or sigma <= 0:
