@@ -54,8 +54,6 @@ def write_markdown(name: str, body: str, *, title: str | None = None, note: str 
     stamp = (f"Measured {datetime.date.today().isoformat()} at commit {git_commit()} by `{command}` "
              f"({platform.machine()}, {os.cpu_count()} CPUs{load}; one run).")
     text = f"# {title or name}\n\n{stamp}\n\n" + (f"{note.strip()}\n\n" if note.strip() else "") + body.rstrip() + "\n"
-    path = out / f"{name}.md"
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-    return path
+    from md_classic.io.atomic import atomic_write_text  # a fresh temporary beside the page, renamed over it
+
+    return atomic_write_text(out / f"{name}.md", text)

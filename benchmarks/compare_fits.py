@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import re
 import sys
 import time
@@ -33,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import _report  # noqa: E402  (benchmarks/_report.py)
+from md_classic.io.atomic import atomic_write_text  # noqa: E402
 import pose_fitting as pf  # noqa: E402
 
 # Two ratios within this relative difference count as a tie.
@@ -198,11 +198,8 @@ def main(argv=None) -> dict:
         body = "**Interrupted**: only the pairs below were fitted.\n\n" + body
     print("\n" + body.split("\n\n")[2 if interrupted else 1])
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = json_path.with_suffix(".json.tmp")
-    with open(tmp, "w") as fh:
-        json.dump({"a": kw[0], "b": kw[1], "labels": labels, "records": records,
-                   "summary": summary}, fh, indent=2)
-    os.replace(tmp, json_path)
+    atomic_write_text(json_path, json.dumps({"a": kw[0], "b": kw[1], "labels": labels, "records": records,
+                                             "summary": summary}, indent=2))
     page = _report.write_markdown(f"compare_{args.name}", body, title=f"benchmarks/compare_fits.py: {args.name}",
                                   out_dir=args.out_dir)
     print(f"wrote {json_path} and {page}")

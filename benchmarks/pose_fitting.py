@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from md_classic.core.camera import Camera, camera_from_pytorch3d  # noqa: E402
 from md_classic.core.metrics import accel_error, mpjpe, pa_mpjpe, pve  # noqa: E402
-from md_classic.datasets.synthetic import background_field, feature_field, render_feature_video  # noqa: E402
+from md_classic.datasets.synthetic import (background_field, feature_field, realistic_video,  # noqa: E402
+                                           render_feature_video)
 
 DATA = Path(os.environ.get("MD_CLASSIC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
@@ -49,24 +50,8 @@ def _video(V, faces, rest, cam, fs, channels, noise, seed=0, realism=None, sym_r
     base = feature_field(rest, channels, seed=seed)
     if realism is None or realism.unique or not (realism.share or realism.drift or realism.dropout):
         return render_feature_video(V, faces, base, cam, fs, supersample=8, noise=noise, background=bg, seed=seed)
-    return _realistic_video(V, faces, base, rest, cam, fs, realism, bg, noise, seed,
-                            rest if sym_rest is None else sym_rest, labels)
-
-
-def _realistic_video(V, faces, base, rest, cam, fs, realism, bg, noise, seed, sym_rest, labels):
-    from md_classic.datasets.synthetic import (dropout_fade, first_frame_visible, lateral_part, mirror_map,
-                                               realistic_vertex_features, symmetry_plane)
-
-    L, N = V.shape[:2]
-    normal, offset, _ = symmetry_plane(sym_rest)
-    mirror = mirror_map(sym_rest, normal, offset) if realism.share else None
-    feats = realistic_vertex_features(base, rest, L, realism.share, realism.drift, mirror, seed=realism.seed)
-    fade = None
-    if realism.dropout:  # a part the camera sees in the first frame
-        seen = first_frame_visible(V, faces, cam, fs)
-        fade = dropout_fade(L, lateral_part(sym_rest, normal, offset, labels=labels, visible=seen), N)
-    return render_feature_video(V, faces, feats, cam, fs, supersample=8, noise=noise, background=bg, seed=seed,
-                                fade=fade)
+    return realistic_video(V, faces, base, rest, cam, fs, realism, bg, noise=noise, seed=seed, labels=labels,
+                           symmetry_vertices=sym_rest)
 
 
 def _v2f(realism):

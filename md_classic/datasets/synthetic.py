@@ -469,23 +469,27 @@ def limb_labels(parents: np.ndarray, skin_joints: np.ndarray, skin_weights: np.n
 def realistic_video(frames: np.ndarray, faces: np.ndarray, base_features: np.ndarray,
                     rest_vertices: np.ndarray, camera: Camera, feature_size: tuple[int, int],
                     realism: Realism, background: np.ndarray, *, noise: float = 0.0,
-                    supersample: int = 8, seed: int = 0, labels: np.ndarray | None = None) -> np.ndarray:
+                    supersample: int = 8, seed: int = 0, labels: np.ndarray | None = None,
+                    symmetry_vertices: np.ndarray | None = None) -> np.ndarray:
     """The feature video [L, A, h, w] of posed ``frames`` [L, N, 3] with ``realism``'s sharing,
     drift and dropout (the turn is part of the motion: :func:`apply_turn` the frames first).
 
     base_features [N, A]: unique features (:func:`feature_field`); rest_vertices [N, 3]: the
-    asset's rest mesh, whose :func:`symmetry_plane` defines the mirror vertices; labels: optional
-    [N] limb labels (:func:`limb_labels`) to choose the dropped-out limb from.
+    asset's rest mesh, whose :func:`symmetry_plane` defines the mirror vertices and the dropped
+    part (``symmetry_vertices`` [N, 3] instead where given: an asset's own rest pose when the
+    features were laid out on another); labels: optional [N] limb labels (:func:`limb_labels`) to
+    choose the dropped-out limb from.
     """
     L, N = frames.shape[:2]
-    normal, offset, _ = symmetry_plane(rest_vertices)
-    mirror = mirror_map(rest_vertices, normal, offset) if realism.share else None
+    sym = rest_vertices if symmetry_vertices is None else symmetry_vertices
+    normal, offset, _ = symmetry_plane(sym)
+    mirror = mirror_map(sym, normal, offset) if realism.share else None
     feats = realistic_vertex_features(base_features, rest_vertices, L, realism.share, realism.drift,
                                       mirror, seed=realism.seed)
     fade = None
-    if realism.dropout:
+    if realism.dropout:  # a part the camera sees in the first frame
         seen = first_frame_visible(frames, faces, camera, feature_size)
-        fade = dropout_fade(L, lateral_part(rest_vertices, normal, offset, labels=labels, visible=seen), N)
+        fade = dropout_fade(L, lateral_part(sym, normal, offset, labels=labels, visible=seen), N)
     return render_feature_video(frames, faces, feats, camera, feature_size, supersample=supersample,
                                 noise=noise, background=background, seed=seed, fade=fade)
 

@@ -23,7 +23,7 @@ from ..core.basis import cosine_basis
 from ..core.camera import Camera, load_camera
 from ..errors import InputError
 from ..core.losses import LossWeights
-from ..matching.correspond import COARSE_SIGMA, NOISY_SHARE, UnitFrames, match_two_scales, matches_from_tracks
+from ..matching.correspond import UnitFrames, match_two_scales, matches_from_tracks
 from ..io.tracks import load_tracks
 from ..objectives import CorrespondenceObjective, ReferenceObjective, RefinementObjective, unit_features
 from ..optim.optimize import SmoothOptions, minimize_frozen, minimize_smooth
@@ -372,11 +372,17 @@ class ExtraView:
     features_name: str | None
 
 
+def _two_scale_options(mc: MatchingConfig) -> dict:
+    """The keywords of :func:`~md_classic.matching.correspond.match_two_scales` that the matching
+    options set (every view is matched the same way)."""
+    return {"sigma": mc.smoothing, "channels": mc.channels, "search": mc.search, "noisy_share": mc.noisy_share}
+
+
 def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: str = "embreex",
-               match_channels=None, match_search: str = "candidates",
-               match_smoothing: float = COARSE_SIGMA, match_noisy_share: float = NOISY_SHARE) -> ExtraView:
+               matching: MatchingConfig | None = None) -> ExtraView:
     """Load and check a further view (camera, features) of the problem's motion, reproject its
-    reference frame and match the vertices it sees into its frames."""
+    reference frame and match the vertices it sees into its frames (``matching``: the options,
+    default the schema's)."""
     _, _, _, cam_video, normalise, camera_name, feats, features_name = \
         _load_inputs(None, camera, features, image_size, load_mesh_file=False)
     if normalise != prob.normalise:
@@ -391,8 +397,7 @@ def setup_view(prob: FitProblem, camera, features, *, image_size=None, backend: 
     reference = _reproject_view(built.model, feats, ref_frame, cam_video, backend, camera_name)
     cam_feat = cam_video.scaled((h, w))
     matches = match_two_scales(built.model.rest_vertices, reference.visible_vertices, cam_feat, UnitFrames(feats),
-                               ref_frame, sigma=match_smoothing, channels=match_channels, search=match_search,
-                               noisy_share=match_noisy_share)
+                               ref_frame, **_two_scale_options(matching or MatchingConfig()))
     return ExtraView(cam_feat, reference, matches, camera_name, features_name)
 
 
@@ -521,8 +526,7 @@ def setup(mesh, camera, features, config: FitConfig | None = None, *, views=None
         import warnings
 
         warnings.warn("the matching options (match_search, match_smoothing, match_channels, match_noisy_share) "
-                      "are ignored: "
-                      "the tracks replace the feature matching", OptionWarning, stacklevel=2)
+                      "are ignored: the tracks replace the feature matching", OptionWarning, stacklevel=2)
     prob = load_problem(mesh, camera, features, cfg)
     match(prob, views=views, tracks=tracks)
     return prob
@@ -558,8 +562,7 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
         prob.matches = match_two_scales(np.asarray(prob.built.model.rest_vertices, np.float64),
                                         prob.reference.visible_vertices, prob.camera,
                                         UnitFrames(prob.features, prob.objective.pixel_norms), prob.reference_frame,
-                                        sigma=mc.smoothing, channels=mc.channels, search=mc.search,
-                                        noisy_share=mc.noisy_share, **alternatives)
+                                        **_two_scale_options(mc), **alternatives)
         scales = prob.matches.scales
         if scales is not None and scales["noisy"]:
             _say(cfg, f"the features look noisy: the fine and the coarse matches disagree on "
@@ -571,9 +574,7 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
                  + ": ambiguous matches follow each vertex's motion; a first fit then finds which vertices "
                    "each frame shows")
             prob.matches, prob.lookalike["switched_share"] = track_candidates(prob.matches, prob.reference_frame)
-    prob.views = [setup_view(prob, c, f, image_size=cfg.model.image_size, backend=cfg.backend,
-                             match_channels=mc.channels, match_search=mc.search, match_smoothing=mc.smoothing,
-                             match_noisy_share=mc.noisy_share)
+    prob.views = [setup_view(prob, c, f, image_size=cfg.model.image_size, backend=cfg.backend, matching=mc)
                   for c, f in views]
     prob.timings["matching"] = time.perf_counter() - t
     return prob
