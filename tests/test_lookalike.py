@@ -220,30 +220,84 @@ def test_cesium_man_with_mirror_shared_features_gains_from_the_lookalike_handlin
     assert ratio_auto < 0.9 * ratio_off
 
 
-def test_the_refit_is_discarded_where_the_probe_renders_better(walk_cases, monkeypatch):
-    """The check behind the re-fit: where the exact render objective prefers the probe (its
-    pose, not the look-alikes, was wrong), the probe continues on all the tracked matches."""
+def _scripted_render_objective(monkeypatch, values):
+    """Make the look-alike check's render objective return ``values`` in call order (the probe
+    first, then the re-fit after its first stage, then the whole re-fit). Returns the calls."""
     import md_classic.pipeline.fit as fit_module
 
-    pf, cases = walk_cases
     calls = []
 
     def render_objective(prob, fit_model, params):
         calls.append(params)
-        return 1.0 if len(calls) == 1 else 2.0  # the probe first: it scores better
+        return values[len(calls) - 1]
 
     monkeypatch.setattr(fit_module, "_render_objective", render_objective)
+    return calls
+
+
+def test_the_refit_is_discarded_where_the_probe_renders_better(walk_cases, monkeypatch):
+    """The check behind the re-fit: where the exact render objective prefers the probe (its
+    pose, not the look-alikes, was wrong), the probe continues on all the tracked matches."""
+    pf, cases = walk_cases
+    calls = _scripted_render_objective(monkeypatch, [1.0, 1.1, 1.05])  # close after stage 1, worse at the end
+    r, _ = _fit(pf, cases["realistic"])
+    rec = r.report()["correspondence"]["lookalike"]
+    assert len(calls) == 3 and rec["kept"] == "tracked"
+    assert rec["render_objective"] == {"probe": 1.0, "refit_first_stage": 1.1, "refit": 1.05}
+    names = [s["stage"] for s in r.stages]
+    assert names[0].startswith("occlusion probe")
+    assert [n for n in names if n.startswith("re-fit (discarded)")] == [
+        "re-fit (discarded): matches 1/2 (huber)", "re-fit (discarded): matches 2/2 (geman_mcclure)"]
+    assert names[-2:] == ["tracked fit: matches 1/2 (huber)", "tracked fit: matches 2/2 (geman_mcclure)"]
+    # and the other way round: the re-fit kept, its stages last, named as one schedule
+    calls = _scripted_render_objective(monkeypatch, [1.0, 1.1, 0.9])
+    r, _ = _fit(pf, cases["realistic"])
+    rec = r.report()["correspondence"]["lookalike"]
+    assert len(calls) == 3 and rec["kept"] == "refit"
+    assert [s["stage"] for s in r.stages][-2:] == ["matches 1/2 (huber)", "matches 2/2 (geman_mcclure)"]
+    assert not any(s["stage"].startswith(("re-fit (discarded)", "tracked fit")) for s in r.stages)
+
+
+def test_a_refit_far_behind_after_its_first_stage_is_given_up_there(walk_cases, monkeypatch):
+    """Past REFIT_GIVE_UP_RATIO after the first stage the re-fit's second stage is not run: the
+    probe continues straight away, and the record says why."""
+    import md_classic.pipeline.fit as fit_module
+
+    pf, cases = walk_cases
+    ratio = fit_module.REFIT_GIVE_UP_RATIO
+    calls = _scripted_render_objective(monkeypatch, [1.0, 1.01 * ratio])
     r, _ = _fit(pf, cases["realistic"])
     rec = r.report()["correspondence"]["lookalike"]
     assert len(calls) == 2 and rec["kept"] == "tracked"
-    assert rec["render_objective"] == {"probe": 1.0, "refit": 2.0}
+    assert rec["render_objective"] == {"probe": 1.0, "refit_first_stage": 1.01 * ratio}
     names = [s["stage"] for s in r.stages]
-    assert any(n.startswith("occlusion probe") for n in names)
-    assert any(n.startswith("re-fit (discarded)") for n in names)
-    assert names[-1].startswith("tracked fit")
-    # and the other way round: the re-fit kept, its stages last
-    calls.clear()
-    monkeypatch.setattr(fit_module, "_render_objective", lambda prob, m, p: calls.append(p) or float(2 - len(calls)))
+    assert [n for n in names if n.startswith("re-fit")] == ["re-fit (discarded): matches 1/2 (huber)"]
+    assert names[-1] == "tracked fit: matches 2/2 (geman_mcclure)"
+    # just inside the ratio the re-fit runs on (and is kept where it ends better)
+    calls = _scripted_render_objective(monkeypatch, [1.0, 0.99 * ratio, 0.5])
     r, _ = _fit(pf, cases["realistic"])
-    assert r.report()["correspondence"]["lookalike"]["kept"] == "refit"
-    assert not any(s["stage"].startswith(("re-fit (discarded)", "tracked fit")) for s in r.stages)
+    assert len(calls) == 3 and r.report()["correspondence"]["lookalike"]["kept"] == "refit"
+
+
+def test_a_schedule_run_in_pieces_gives_the_same_fit(walk_cases):
+    """Why giving the re-fit up after a stage changes nothing where it is not given up: each
+    stage starts a fresh L-BFGS run from the previous stage's result, so the second stage
+    started from the first's result is the whole schedule's second stage."""
+    from md_classic.core.basis import cosine_basis
+    from md_classic.optim.optimize import SmoothOptions, minimize_smooth
+    from md_classic.pipeline.fit import setup
+
+    pf, cases = walk_cases
+    case = cases["realistic"]
+    prob = setup(case["mesh"], case["camera"], case["features"], model=case["model"], progress=False)
+    from md_classic.pipeline.fit import _correspondence_objective
+
+    corr = _correspondence_objective(prob, prob.built.model, prob.matches,
+                                     prob.config.weights.loss_weights(correspondence=True),
+                                     [(v.camera, v.matches) for v in prob.views])
+    B = cosine_basis(corr.n_frames, 4, prob.reference_frame)
+    schedule = (("huber", 12), ("geman_mcclure", 12))
+    whole = minimize_smooth(corr, B, SmoothOptions(schedule=schedule), progress=False)
+    first = minimize_smooth(corr, B, SmoothOptions(schedule=schedule[:1]), progress=False)
+    second = minimize_smooth(corr, B, SmoothOptions(schedule=schedule[1:]), progress=False, start=first.coeffs)
+    np.testing.assert_array_equal(second.coeffs, whole.coeffs)

@@ -99,3 +99,20 @@ def test_farthest_point_sampling_spreads_points():
     idx = farthest_point_sampling(pts, 20)
     d = np.linalg.norm(pts[idx][:, None] - pts[idx][None], axis=-1) + np.eye(20) * 9
     assert len(set(idx.tolist())) == 20 and d.min() > 0.1
+
+
+def test_fused_posing_equals_the_composition_it_replaces(models):
+    # vertices() poses with one product [Z | rest | 1] A; the base class composes the Poisson
+    # part (deformed) and rigid_transform. Same numbers to rounding, forward and VJP, with
+    # rotations, translations and centres away from zero.
+    from md_classic.models.njf import JacobianFieldModel
+
+    _, h = models
+    rng = np.random.default_rng(5)
+    P = h.p_init + 0.3 * rng.standard_normal((4, h.n_params))
+    g = rng.standard_normal((4, len(h.rest_vertices), 3))
+    fused, composed = h.vertices(P), JacobianFieldModel.vertices(h, P)
+    assert fused.flags.c_contiguous and fused.shape == composed.shape
+    assert np.abs(fused - composed).max() < 1e-12 * np.abs(composed).max()
+    g_fused, g_composed = h.vertices_vjp(P, g), JacobianFieldModel.vertices_vjp(h, P, g)
+    assert np.abs(g_fused - g_composed).max() < 1e-12 * np.abs(g_composed).max()

@@ -607,11 +607,11 @@ class LBSModel(AnimationModel):
             g_G = self.scale * flat[:-1].reshape(-1, 4, L, 3).transpose(2, 0, 3, 1)
             g_tr = TRANSLATION_SCALE * flat[-1].reshape(L, 3)
         elif self._vertex_grad_needed:
-            g_tr = TRANSLATION_SCALE * g.sum(axis=1)
+            g_tr = TRANSLATION_SCALE * np.einsum("lnk->lk", g)  # faster than g.sum(axis=1) (njf.py)
             g_v, g_G = linear_blend_skinning_vjp(f["v"], self.weights, f["G"], self.scale * g,
                                                  vertices_grad=True)
         else:
-            g_tr = TRANSLATION_SCALE * g.sum(axis=1)
+            g_tr = TRANSLATION_SCALE * np.einsum("lnk->lk", g)  # faster than g.sum(axis=1) (njf.py)
             g_v, g_G = None, skin_with_matrix_vjp(S_T, self.scale * g)
         g_Rw, g_tw = skinning_transforms_vjp(f["Rw"], f["tw"], self.inverse_bind, g_G)
         g_lin, _ = forward_kinematics_vjp(f["lin"], f["t_loc"], self.parents, g_Rw, g_tw,

@@ -57,13 +57,16 @@ def rigid_transform_vjp(u: np.ndarray, rot: np.ndarray, trans: np.ndarray, cente
     u, rot, center, g = (np.asarray(x, dtype=np.float64) for x in (u, rot, center, g))
     R = axis_angle_to_matrix(rot)
     g_u = g @ R  # R^T g_n per vertex, in row-vector form
-    g_sum = g.sum(axis=1)
+    # einsum, not g.sum(axis=1): numpy reduces the middle axis of [L, N, 3] about 4x slower
+    # (1 ms against 0.25 ms at N = 4098, L = 16; 15% of a handle-NJF fit; the fits came out
+    # bit-identical)
+    g_sum = np.einsum("lnk->lk", g)
     # sum_n g_n (u_n - c)^T = g^T u - g_sum c^T
     g_R = np.swapaxes(g, -1, -2) @ u - g_sum[:, :, None] * center[:, None, :]
     g_rot = axis_angle_to_matrix_vjp(rot, g_R)
     g_trans = TRANSLATION_SCALE * g_sum
     # c enters as +c and through -R c: sum_n (g_n - R^T g_n).
-    g_center = g_sum - g_u.sum(axis=1)
+    g_center = g_sum - np.einsum("lnk->lk", g_u)
     return g_u, g_rot, g_trans, g_center
 
 

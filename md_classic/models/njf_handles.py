@@ -13,7 +13,11 @@ vertices become a dense product with a precomputed response matrix:
 
     u = rest + Z (H - I)           Z [N, 3 n_handles], one multi-RHS solve at construction,
 
-so an evaluation needs no sparse solve at all. The result is an ordinary NJF parameter vector
+so an evaluation needs no sparse solve at all. The rigid part is linear in u too, so each
+frame's posed vertices are one product with an extended response, ``[Z | rest | 1] A_l``
+(:meth:`HandleNJFModel.vertices`): one dense [N, 3n + 4] x [3n + 4, 3L] product per evaluation
+and one for its VJP, instead of passes over [L, N, 3] arrays for the Poisson part and again for
+the rigid part. The result is an ordinary NJF parameter vector
 (``full_params``), on which the exact reference objective is evaluated and outputs are written.
 
 Handle weights: n_handles centres by farthest-point sampling; each centre's indicator diffused
@@ -28,8 +32,9 @@ import igl
 import numpy as np
 import scipy.sparse as sp
 
+from ..core.rotation import axis_angle_to_matrix, axis_angle_to_matrix_vjp
 from .base import LastCall
-from .njf import JacobianFieldModel, NJFModel, factorize_spd
+from .njf import TRANSLATION_SCALE, JacobianFieldModel, NJFModel, factorize_spd
 
 
 def farthest_point_sampling(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
@@ -112,6 +117,9 @@ class HandleNJFModel(JacobianFieldModel):
         Z = njf.solve_gradient_field(field)  # [N, 3n]
         Z -= Z.mean(axis=0)
         self.Z = np.ascontiguousarray(Z)
+        # [Z | rest | 1] [N, 3n + 4]: posing and its VJP are one product each (vertices())
+        self._Z_ext = np.concatenate([self.Z, self.rest_vertices, np.ones((len(Z), 1))], axis=1)
+        self._Z_ext_T = np.ascontiguousarray(self._Z_ext.T)
         self._deformed = LastCall(self.deformed)
         self._deformed_vjp = self.deformed_vjp
         self._init_layout(n)
@@ -134,6 +142,57 @@ class HandleNJFModel(JacobianFieldModel):
         L, N = g.shape[0], g.shape[1]
         gD = self.Z.T @ np.ascontiguousarray(g.transpose(1, 0, 2).reshape(N, 3 * L))  # [3n, 3L]
         return gD.reshape(self.n_handles, 3, L, 3).transpose(2, 0, 3, 1)
+
+    # -- posing: Poisson and rigid part in one product ------------------------------------
+
+    def _posing(self, params: np.ndarray):
+        """params [L, P] -> (A [3n + 4, 3L] with vertices = [Z | rest | 1] A, D [L, 3n, 3]
+        (D_l[3b + d, k] = H[l, b, k, d] - I[k, d]), R [L, 3, 3], rot, center [L, 3]).
+
+        Frame l's vertices are R_l (Z D_l + rest - c_l) + c_l + 0.1 t_l in column form, i.e.
+        in row form Z (D_l R_l^T) + rest R_l^T + 1 (c_l - R_l c_l + 0.1 t_l)^T."""
+        H, rot, trans, center = self._split(params)
+        L, n = H.shape[0], self.n_handles
+        R = axis_angle_to_matrix(rot)
+        Rt = np.swapaxes(R, -1, -2)
+        D = (H - np.eye(3)).transpose(0, 1, 3, 2).reshape(L, 3 * n, 3)
+        A = np.empty((3 * n + 4, L, 3))
+        A[:3 * n] = (D @ Rt).transpose(1, 0, 2)
+        A[3 * n:3 * n + 3] = Rt.transpose(1, 0, 2)
+        A[3 * n + 3] = center - np.einsum("lij,lj->li", R, center) + TRANSLATION_SCALE * trans
+        return A.reshape(3 * n + 4, 3 * L), D, R, rot, center
+
+    def vertices(self, params: np.ndarray) -> np.ndarray:
+        """params [L, P] -> posed vertices [L, N, 3]; equal to ``rigid_transform(deformed(H),
+        rot, trans, center)`` (the composition the base class evaluates) to rounding, at a
+        third of its cost (benchmarks/speed.py)."""
+        A = self._posing(params)[0]
+        L, N = A.shape[1] // 3, self._Z_ext.shape[0]
+        return np.ascontiguousarray((self._Z_ext @ A).reshape(N, L, 3).transpose(1, 0, 2))
+
+    def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
+        """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P].
+
+        One product [Z | rest | 1]^T g gives per frame Z^T g_l [3n, 3], rest^T g_l [3, 3] and
+        sum_n g_n [3]; everything else is per-frame 3x3 algebra."""
+        _, D, R, rot, center = self._posing(params)
+        g = np.asarray(g_vertices, dtype=np.float64)
+        L, N, n = g.shape[0], g.shape[1], self.n_handles
+        G = (self._Z_ext_T @ np.ascontiguousarray(g.transpose(1, 0, 2)).reshape(N, 3 * L)).reshape(-1, L, 3)
+        ZG = G[:3 * n].transpose(1, 0, 2)  # [L, 3n, 3] Z^T g_l
+        restG = G[3 * n:3 * n + 3].transpose(1, 0, 2)  # [L, 3, 3] rest^T g_l
+        g_sum = G[3 * n + 3]  # [L, 3]
+        # dLoss/dR_l = sum_n g_n (u_n - c)^T with u = Z D_l + rest
+        g_R = (np.swapaxes(ZG, -1, -2) @ D + np.swapaxes(restG, -1, -2)
+               - g_sum[:, :, None] * center[:, None, :])
+        out = np.empty((L, self.n_params))
+        n_jac = 9 * n
+        # the Jacobian block: dLoss/dD_l = Z^T g_l R_l, back to H[l, b, k, d] row-major
+        out[:, :n_jac].reshape(L, n, 3, 3)[...] = (ZG @ R).reshape(L, n, 3, 3).transpose(0, 1, 3, 2)
+        out[:, n_jac:n_jac + 3] = axis_angle_to_matrix_vjp(rot, g_R)
+        out[:, n_jac + 3:n_jac + 6] = TRANSLATION_SCALE * g_sum
+        out[:, n_jac + 6:] = g_sum - np.einsum("lk,lkj->lj", g_sum, R)  # sum_n (g_n - R^T g_n)
+        return out
 
     # -- to the full NJF parameters ---------------------------------------------------------
 

@@ -332,8 +332,11 @@ def _register_models() -> None:
                  make_inputs=model_inputs(njf_model, 0.2), name="models.njf:NJFModel.vertices_vjp")
     from .njf_handles import HandleNJFModel
     register_vjp(HandleNJFModel.deformed, HandleNJFModel.deformed_vjp, make_inputs=field_inputs(handles_model))
-    register_vjp(njf.JacobianFieldModel.vertices, njf.JacobianFieldModel.vertices_vjp,
-                 make_inputs=model_inputs(handles_model, 0.2), name="models.njf_handles:HandleNJFModel.vertices_vjp")
+    # the handle model poses in one fused product (its own vertices / vertices_vjp); the
+    # composition of deformed and rigid_transform it replaces is checked against it in
+    # tests/test_njf_handles.py
+    register_vjp(HandleNJFModel.vertices, HandleNJFModel.vertices_vjp,
+                 make_inputs=model_inputs(handles_model, 0.2))
 
 
 _register_core()

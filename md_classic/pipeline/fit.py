@@ -731,14 +731,16 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
     matches of the vertices the probe's pose shows in no feature pixel, and a check of the
     re-fit against the probe on the exact render objective. Where the probe scores better (its
     pose, not the look-alikes, was wrong: an abrupt turn, fast parts at coarse resolution), the
-    re-fit is discarded and the probe continues on all the tracked matches. Returns the
-    OptimizeResult; ``prob.lookalike`` records dropped_share, the two render objectives and
-    which fit was kept.
+    re-fit is discarded and the probe continues on all the tracked matches; where the re-fit
+    renders REFIT_GIVE_UP_RATIO times worse than the probe after its first stage, it is
+    discarded there (:func:`_refit_unless_losing`). Returns the OptimizeResult;
+    ``prob.lookalike`` records dropped_share, the render objectives (probe, refit_first_stage,
+    refit unless given up) and which fit was kept.
 
     Measured (MPJPE or PVE / static, full size; docs/issue14_realistic_features.md): the re-fit
     alone turned the coarse tube from 0.30 into 0.68 and the turning quadruped from 0.42 into
     0.66; with the check 0.30 and 0.43, while CesiumMan (0.625) and the other realistic cases
-    keep the re-fit. The check costs two evaluations of the render objective; the fallback a
+    keep the re-fit. The check costs three evaluations of the render objective; the fallback a
     whole fit, only where it is taken.
     """
     cfg, record = prob.config, prob.lookalike
@@ -747,17 +749,22 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis, rows, smooth_options)
     if probe.interrupted or probe.message == "time limit reached":
         return probe  # its best point is the best result so far
-    refit = minimize_smooth(refit_obj, basis, replace(smooth_options, time_limit=_remaining(deadline)),
-                            progress=progress)
+    refit, abandoned = _refit_unless_losing(prob, refit_obj, fit_model, basis, smooth_options, probe, deadline)
     record["kept"] = "refit"
-    if not (refit.interrupted or refit.message == "time limit reached"):
+    if abandoned:
+        _say(cfg, "the re-fit without unseen vertices' matches renders far worse than the probe after its first "
+                  "stage: continuing the probe")
+    elif not (refit.interrupted or refit.message == "time limit reached"):
+        ro = record["render_objective"]
         try:
-            record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params),
-                                          "refit": _render_objective(prob, fit_model, refit.params)}
+            if "refit" not in ro:
+                ro["refit"] = _render_objective(prob, fit_model, refit.params)
         except KeyboardInterrupt:  # between two fits: keep the re-fit
             refit.interrupted, refit.message = True, "interrupted; best result so far kept"
-    if "render_objective" in record and record["render_objective"]["probe"] <= record["render_objective"]["refit"]:
-        _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe: continuing the probe")
+        if ro.get("refit", -np.inf) >= ro["probe"]:
+            _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe: continuing the probe")
+            abandoned = True
+    if abandoned:
         cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
                                progress=progress, start=probe.coeffs)
         record["kept"] = "tracked"
@@ -765,6 +772,53 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         return _chained(cont, [("occlusion probe: ", probe, False), ("re-fit (discarded): ", refit, True)],
                         "tracked fit: ")
     return _chained(refit, [("occlusion probe: ", probe, True)], "")
+
+
+# The re-fit stops after its first stage (Huber) when it renders this many times worse than
+# the probe: its later stages then do not catch up. Measured over the 84 look-alike fits of the
+# benchmark (8 cases, realistic / coarse / dropout / turn, drift seeds 0-2; commit of this line):
+# a re-fit that went on to be kept rendered at most 1.21x the probe's objective after its first
+# stage; 8 of the 20 re-fits that went on to lose (the tube's, 1.28-1.83x) stop here, which saves
+# their second stage (a quarter of those fits' time), with the same result as the whole re-fit.
+REFIT_GIVE_UP_RATIO = 1.3
+
+
+def _refit_unless_losing(prob: FitProblem, refit_obj, fit_model, basis, smooth_options, probe, deadline):
+    """The re-fit from the rest pose, stage by stage; after the first stage its render objective
+    is compared with the probe's (both recorded in ``prob.lookalike["render_objective"]``: probe,
+    refit_first_stage) and the re-fit stops where it is REFIT_GIVE_UP_RATIO times worse.
+    Returns (OptimizeResult, whether it stopped so). Splitting the schedule changes nothing:
+    each stage starts a fresh L-BFGS run from the previous stage's result either way."""
+    record, progress = prob.lookalike, prob.config.output.progress
+    schedule = tuple(smooth_options.schedule)
+    first = minimize_smooth(refit_obj, basis, replace(smooth_options, schedule=schedule[:1],
+                                                      time_limit=_remaining(deadline)), progress=progress)
+    if first.interrupted or first.message == "time limit reached":
+        return first, False
+    try:
+        record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params),
+                                      "refit_first_stage": _render_objective(prob, fit_model, first.params)}
+    except KeyboardInterrupt:  # between two fits: keep the re-fit's first stage
+        first.interrupted, first.message = True, "interrupted; best result so far kept"
+        return first, False
+    ro = record["render_objective"]
+    if len(schedule) == 1:
+        ro["refit"] = ro.pop("refit_first_stage")
+        return first, False
+    if ro["refit_first_stage"] > REFIT_GIVE_UP_RATIO * ro["probe"]:
+        return _stage_names(first, schedule), True
+    rest = minimize_smooth(refit_obj, basis, replace(smooth_options, schedule=schedule[1:],
+                                                     time_limit=_remaining(deadline)), progress=progress,
+                           start=first.coeffs)
+    return _stage_names(_chained(rest, [("", first, False)], ""), schedule), False
+
+
+def _stage_names(res, schedule):
+    """``res`` with its stages named by their place in the whole ``schedule`` ("matches 1/2
+    (huber)"), as one minimize_smooth over it names them, where the schedule ran in pieces."""
+    for i, st in enumerate(res.stages, 1):
+        st["stage"] = f"matches {i}/{len(schedule)} ({st['robust']})"
+    return res
 
 
 def _chained(last, earlier, last_prefix: str):
