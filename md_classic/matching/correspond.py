@@ -179,7 +179,11 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
     alt = alternatives is not None and alternatives > 0
     if alt:
         alt_uv, alt_cos = uv.copy(), np.full((L, n), -np.inf)
-        r2_alt = float(alternatives) ** 2
+        r_alt = float(alternatives)
+        ri = int(np.floor(r_alt))
+        dgy, dgx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
+        near = dgx ** 2 + dgy ** 2 <= r_alt ** 2  # the disc's pixel offsets (not "at least r away")
+        disc = np.stack([dgx[near], dgy[near]], axis=1)  # [|disc|, 2]
     gy, gx = np.mgrid[-1:2, -1:2]
     offsets = np.stack([gx.ravel(), gy.ravel()], 1)  # [9, 2]
     # Two exact ways to the vertex scores S = Wv (ref T^T): through the pixel-to-pixel map
@@ -243,9 +247,16 @@ def match_vertices(vertices: np.ndarray, visible: np.ndarray, camera: Camera,
             cos[l, s:e] = smax / a_norm[s:e]
             if alt:  # the best position outside a disc of radius `alternatives` around the first
                 px = pixels_of if search == "candidates" else np.arange(h * w)
-                pxx, pxy = (px % w).astype(np.int32), (px // w).astype(np.int32)
-                d2 = (pxx[None, :] - bx[:, None].astype(np.int32)) ** 2 + (pxy[None, :] - by[:, None].astype(np.int32)) ** 2
-                S2 = np.where(d2 > r2_alt, S, -np.inf)
+                # S with the disc's pixels set to -inf: the disc's few offsets are scattered
+                # into a copy (not a distance test over every candidate pixel of every row)
+                S2 = np.array(S)
+                dx, dy = disc[:, 0], disc[:, 1]
+                qx, qy = bx[:, None] + dx[None, :], by[:, None] + dy[None, :]  # [c, |disc|]
+                inside = (qx >= 0) & (qx < w) & (qy >= 0) & (qy < h)
+                flat = np.where(inside, qy * w + qx, 0)
+                cols_in = column_of[flat] if search == "candidates" else flat
+                hit = inside & (cols_in >= 0)
+                S2[np.broadcast_to(rows[:, None], hit.shape)[hit], cols_in[hit]] = -np.inf
                 arg2 = np.argmax(S2, axis=1)
                 best2 = px[arg2]
                 b2x, b2y = best2 % w, best2 // w
