@@ -106,7 +106,7 @@ def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16, view2=False, realis
             "features": _video(V, model.faces, V[0], cam, fs, channels, noise, realism=realism,
                                sym_rest=asset.rest_vertices(),
                                labels=limb_labels(asset.parents, asset.skin_joints, asset.skin_weights)),
-            "gt_vertices": V, "gt_joints": J, "faces": model.faces}
+            "gt_vertices": V, "gt_joints": J, "faces": model.faces, "mesh_file": (str(path), float(times[0]))}
     if view2:
         cam2 = _camera_at(centre, 2.6, (fs[0] * 8, fs[1] * 8), azim=30.0 + SECOND_VIEW_AZIMUTH)
         case["views"] = [(cam2, _video(V, model.faces, V[0], cam2, fs, channels, noise))]
@@ -127,18 +127,18 @@ def case_rig(kind, motion):
             c2 = make_rig_case(kind, motion, n_frames=L, feature_size=fs, n_channels=channels, noise=noise,
                                azimuth_deg=az)
             views = [(c2.camera, c2.features)]
-        asset = getattr(c, "asset", None)
-        if asset is None:
-            import tempfile
+        import tempfile
 
-            from md_classic.models.gltf_skin import load_gltf_skin
-            from md_classic.datasets.synthetic_rigs import write_rig_glb
+        from md_classic.models.gltf_skin import load_gltf_skin
+        from md_classic.datasets.synthetic_rigs import write_rig_glb
 
-            d = tempfile.mkdtemp()
-            write_rig_glb(os.path.join(d, "rig.glb"), c.rig)
-            asset = load_gltf_skin(os.path.join(d, "rig.glb"))
+        glb = os.path.join(tempfile.mkdtemp(), "rig.glb")
+        write_rig_glb(glb, c.rig)
+        asset = load_gltf_skin(glb)
+        # mesh_file: (glTF path, clip time to pose it at or None), for fitting with another checkout
         case = {"mesh": asset, "model": "skin", "camera": c.camera, "features": c.features,
-                "gt_vertices": c.gt_vertices, "gt_joints": c.gt_joints, "faces": c.model.faces}
+                "gt_vertices": c.gt_vertices, "gt_joints": c.gt_joints, "faces": c.model.faces,
+                "mesh_file": (glb, None)}
         if views:
             case["views"] = views
         return case
