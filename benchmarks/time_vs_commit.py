@@ -155,10 +155,12 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--commit", default=BASELINE, help=f"the commit to compare with (default {BASELINE})")
     ap.add_argument("--cases", default=",".join(pf.CASES))
     ap.add_argument("--variants", default="unique,realistic",
-                    help=f"comma-separated of {', '.join(pf.VARIANTS)} (default unique,realistic)")
+                    help=f"comma-separated of {', '.join(pf.VARIANTS)} or 'all' (default unique,realistic)")
     ap.add_argument("--noise", type=float, default=0.02)
     ap.add_argument("--repeats", type=int, default=2, help="runs of each side per case; the fastest counts")
     args = ap.parse_args(argv)
+    if args.variants == "all":
+        args.variants = ",".join(pf.VARIANTS)
     for v in args.variants.split(","):
         if v not in pf.VARIANTS:
             sys.exit(f"unknown variant {v!r} ({', '.join(pf.VARIANTS)})")
