@@ -91,6 +91,65 @@ def _cast_embreex(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dir
     return np.asarray(ids, dtype=np.int64)
 
 
+# directions of the inside test: the second is only cast where the two ways along the first
+# disagree (a ray grazing an edge or leaving through a hole); fixed, so the test is deterministic
+_INSIDE_DIRECTIONS = np.array([[0.4395064455, 0.617598629942, 0.652231566745],
+                               [-0.5773502692, 0.7071067812, -0.4082482905]])
+
+
+def _crossings(scene, points: np.ndarray, direction: np.ndarray, step: float, max_hits: int = 64) -> np.ndarray:
+    """[n] how many triangles the rays from points [n, 3] along ``direction`` [3] cross (an
+    Embree scene; each hit re-cast from just past it; a ray reporting the triangle it just
+    left steps further instead of counting it again)."""
+    n = len(points)
+    count = np.zeros(n, np.int64)
+    origin = np.array(points, np.float64)
+    offset = np.full(n, step)
+    last = np.full(n, -1, np.int64)
+    live = np.arange(n)
+    d32 = np.ascontiguousarray(np.broadcast_to(direction.astype(np.float32), (n, 3)))
+    for _ in range(max_hits):
+        if not len(live):
+            break
+        res = scene.run(np.ascontiguousarray(origin[live], dtype=np.float32), d32[:len(live)], output=1)
+        hit = res["geomID"] >= 0
+        live, prim, t = live[hit], res["primID"][hit].astype(np.int64), res["tfar"][hit].astype(np.float64)
+        again = last[live] == prim
+        count[live[~again]] += 1
+        last[live] = prim
+        offset[live] = np.where(again, 2 * offset[live], step)
+        origin[live] += direction * (t + offset[live])[:, None]
+    return count
+
+
+def points_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """[n] bool: which points [n, 3] lie inside the closed mesh (vertices [N, 3], faces [M, 3]).
+
+    Parity of the crossings of a ray both ways along a fixed direction: inside where both are
+    odd; where they disagree, outside if one way crosses nothing (the point is in the open),
+    else the parity along a second fixed direction decides. Embree (embreex), which the
+    correspondence fit has loaded already: no other library is imported for it. The answer
+    of trimesh's ``contains_points`` on a closed mesh, deterministic where that retries in a
+    random direction."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    V = np.asarray(vertices, np.float64)
+    F = np.asarray(faces, np.int64)
+    P = np.asarray(points, np.float64)
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene, np.ascontiguousarray(V[F], dtype=np.float32))
+    # past a hit by a millionth of the mesh's size: above float32 rounding of the coordinates
+    step = max(1e-8, 1e-6 * float(np.linalg.norm(np.ptp(V, axis=0))))
+    d = _INSIDE_DIRECTIONS / np.linalg.norm(_INSIDE_DIRECTIONS, axis=1, keepdims=True)
+    ahead, behind = _crossings(scene, P, d[0], step), _crossings(scene, P, -d[0], step)
+    inside = (ahead % 2 == 1) & (behind % 2 == 1)
+    broken = ((ahead % 2) != (behind % 2)) & (ahead > 0) & (behind > 0)
+    if broken.any():
+        inside[broken] = _crossings(scene, P[broken], d[1], step) % 2 == 1
+    return inside
+
+
 def cast_face_ids(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
                   backend: str = "open3d", rays=None) -> np.ndarray:
     """Index of the nearest face hit by each pixel's ray: [H, W] int32, -1 on misses.

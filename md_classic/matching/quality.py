@@ -84,10 +84,10 @@ def interpenetration(frames: np.ndarray, faces: np.ndarray, n_points: int = 1500
     ``offset`` x the rest mesh's bounding-box diagonal outwards along their normals) that lie
     inside the posed mesh of each frame, i.e. inside another part of the body. frames [L, N, 3]
     (a closed mesh gives ~0 at rest), faces [M, 3]."""
-    # ray parity through Embree via trimesh's embreex intersector: the same answer as open3d's
-    # occupancy (checked on overlapping spheres), without importing open3d into a default fit
-    import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector
+    # ray parity through Embree (core.raycast.points_inside): the same answer as open3d's
+    # occupancy and trimesh's contains_points (checked on overlapping spheres and CesiumMan's
+    # walk), without importing either into a default fit (open3d 1.1 s, trimesh 0.9 s)
+    from ..core.raycast import points_inside
 
     frames = np.asarray(frames, np.float64)
     F = np.asarray(faces, np.int64)
@@ -97,7 +97,7 @@ def interpenetration(frames: np.ndarray, faces: np.ndarray, n_points: int = 1500
     out = np.zeros(len(frames))
     for l, V in enumerate(frames):
         pts = V[rows] + eps * _vertex_normals(V, F)[rows]
-        inside = RayMeshIntersector(trimesh.Trimesh(V, F, process=False)).contains_points(pts)
+        inside = points_inside(V, F, pts)
         out[l] = float(np.mean(inside))
     return out
 
