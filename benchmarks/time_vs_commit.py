@@ -102,9 +102,17 @@ def _error(pf, case, out_npz: str) -> float:
     return m[key] / pf.static_metrics(case)[key]
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM like Ctrl-C: the worktree is removed on the way out
+
+
 def run(args) -> list[dict]:
+    import signal
+
     sys.path.insert(0, str(HERE))
     import pose_fitting as pf
+
+    signal.signal(signal.SIGTERM, _interrupt)
 
     rows = []
     with tempfile.TemporaryDirectory(prefix="md_classic_time_vs_commit_") as tmp:
@@ -167,7 +175,10 @@ def main(argv=None) -> list[dict]:
     for c in args.cases.split(","):
         if c not in pf.CASES:
             sys.exit(f"unknown case {c!r} ({', '.join(pf.CASES)})")
-    rows = run(args)
+    try:
+        rows = run(args)
+    except KeyboardInterrupt:
+        sys.exit("interrupted (the temporary worktree is removed; nothing written)")
     if not rows:
         sys.exit("no case could be fitted")
     import _report
