@@ -776,7 +776,7 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
 
 # The re-fit stops after its first stage (Huber) when it renders this many times worse than
 # the probe: its later stages then do not catch up. Measured over the 84 look-alike fits of the
-# benchmark (8 cases, realistic / coarse / dropout / turn, drift seeds 0-2; commit of this line):
+# benchmark (8 cases, realistic / coarse / dropout / turn, drift seeds 0-2; commit abf58a1):
 # a re-fit that went on to be kept rendered at most 1.21x the probe's objective after its first
 # stage; 8 of the 20 re-fits that went on to lose (the tube's, 1.28-1.83x) stop here, which saves
 # their second stage (a quarter of those fits' time), with the same result as the whole re-fit.
