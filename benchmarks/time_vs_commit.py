@@ -117,8 +117,11 @@ def run(args) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="md_classic_time_vs_commit_") as tmp:
         tree = os.path.join(tmp, "checkout")
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--force", tree, args.commit],
-                       check=True, capture_output=True, text=True)
+        made = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "--force", "--", tree,
+                               args.commit], capture_output=True, text=True)
+        if made.returncode:
+            last = (made.stderr.strip().splitlines() or ["git worktree add failed"])[-1]
+            sys.exit(f"--commit {args.commit}: cannot check it out ({last})")
         try:
             sides = (("commit", tree), ("now", str(ROOT)))
             for name in args.cases.split(","):
