@@ -164,8 +164,9 @@ class HandleNJFModel(JacobianFieldModel):
 
     def vertices(self, params: np.ndarray) -> np.ndarray:
         """params [L, P] -> posed vertices [L, N, 3]; equal to ``rigid_transform(deformed(H),
-        rot, trans, center)`` (the composition the base class evaluates) to rounding, at a
-        third of its cost (benchmarks/speed.py)."""
+        rot, trans, center)`` (the composition the base class evaluates) to rounding; with
+        its VJP 1.2-1.9x faster per evaluation on the benchmark's NJF meshes
+        (benchmarks/posing.py)."""
         A = self._posing(params)[0]
         L, N = A.shape[1] // 3, self._Z_ext.shape[0]
         return np.ascontiguousarray((self._Z_ext @ A).reshape(N, L, 3).transpose(1, 0, 2))
