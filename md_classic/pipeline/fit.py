@@ -780,6 +780,10 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
 # a re-fit that went on to be kept rendered at most 1.21x the probe's objective after its first
 # stage; 8 of the 20 re-fits that went on to lose (the tube's, 1.28-1.83x) stop here, which saves
 # their second stage (a quarter of those fits' time), with the same result as the whole re-fit.
+# On drift seeds 3-4 (56 fits, not used to choose it) no decision changed either, but the tube's
+# turned fit kept a re-fit that was at 1.29x: the margin is thin there. A wrong stop costs
+# little: the probe continues, the fit the check falls back to (there the probe already rendered
+# within 0.4% of the re-fit).
 REFIT_GIVE_UP_RATIO = 1.3
 
 
