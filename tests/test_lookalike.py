@@ -280,9 +280,9 @@ def test_a_refit_far_behind_after_its_first_stage_is_given_up_there(walk_cases, 
 
 
 def test_a_schedule_run_in_pieces_gives_the_same_fit(walk_cases):
-    """Why giving the re-fit up after a stage changes nothing where it is not given up: each
-    stage starts a fresh L-BFGS run from the previous stage's result, so the second stage
-    started from the first's result is the whole schedule's second stage."""
+    """The smooth driver's stages are independent L-BFGS runs, each from the previous stage's
+    result: the second stage started from the first's result is the whole schedule's second
+    stage (so a fit stopped between stages holds exactly the first stage's result)."""
     from md_classic.core.basis import cosine_basis
     from md_classic.optim.optimize import SmoothOptions, minimize_smooth
     from md_classic.pipeline.fit import setup

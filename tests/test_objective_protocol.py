@@ -158,3 +158,17 @@ def test_last_call_never_pairs_a_value_with_another_key(monkeypatch):
     assert np.array_equal(cache(x1), x1 * 2)  # recomputed, not x2's value
     assert np.array_equal(cache(x2), x2 * 2)
     assert len(calls) == 4
+
+
+def test_the_smooth_driver_asks_between_stages_whether_to_go_on(objectives):
+    corr = objectives["corr"]
+    B = cosine_basis(corr.n_frames, 2, 0)
+    schedule = SmoothOptions(schedule=(("huber", 3), ("geman_mcclure", 3), ("geman_mcclure", 3)))
+    asked = []
+    res = minimize_smooth(corr, B, schedule, progress=False,
+                          go_on=lambda stage, params: asked.append((stage, params.shape)) or True)
+    assert asked == [(1, (corr.n_frames, corr.model.n_params)), (2, (corr.n_frames, corr.model.n_params))]
+    assert len(res.stages) == 3 and res.message == "converged"
+    stopped = minimize_smooth(corr, B, schedule, progress=False, go_on=lambda stage, params: False)
+    assert stopped.message == "stopped after stage 1" and not stopped.interrupted
+    assert [s["robust"] for s in stopped.stages] == ["huber"]

@@ -80,12 +80,18 @@ def _cast_open3d(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dirs
     return ids
 
 
-def _cast_embreex(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dirs: np.ndarray):
+def _embree_scene(vertices: np.ndarray, faces: np.ndarray):
+    """An embreex scene of the triangles vertices[faces] (float32, as Embree stores them)."""
     from embreex import rtcore_scene
     from embreex.mesh_construction import TriangleMesh
 
     scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, np.ascontiguousarray(tris_v[faces], dtype=np.float32))
+    TriangleMesh(scene, np.ascontiguousarray(np.asarray(vertices)[faces], dtype=np.float32))
+    return scene
+
+
+def _cast_embreex(tris_v: np.ndarray, faces: np.ndarray, origin: np.ndarray, dirs: np.ndarray):
+    scene = _embree_scene(tris_v, faces)
     origins = np.ascontiguousarray(np.broadcast_to(origin, dirs.shape), dtype=np.float32)
     ids = scene.run(origins, np.ascontiguousarray(dirs, dtype=np.float32))
     return np.asarray(ids, dtype=np.int64)
@@ -131,14 +137,9 @@ def points_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -
     correspondence fit has loaded already: no other library is imported for it. The answer
     of trimesh's ``contains_points`` on a closed mesh, deterministic where that retries in a
     random direction."""
-    from embreex import rtcore_scene
-    from embreex.mesh_construction import TriangleMesh
-
     V = np.asarray(vertices, np.float64)
-    F = np.asarray(faces, np.int64)
     P = np.asarray(points, np.float64)
-    scene = rtcore_scene.EmbreeScene()
-    TriangleMesh(scene, np.ascontiguousarray(V[F], dtype=np.float32))
+    scene = _embree_scene(V, np.asarray(faces, np.int64))
     # past a hit by a millionth of the mesh's size: above float32 rounding of the coordinates
     step = max(1e-8, 1e-6 * float(np.linalg.norm(np.ptp(V, axis=0))))
     d = _INSIDE_DIRECTIONS / np.linalg.norm(_INSIDE_DIRECTIONS, axis=1, keepdims=True)

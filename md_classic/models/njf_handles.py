@@ -120,8 +120,9 @@ class HandleNJFModel(JacobianFieldModel):
         # [Z | rest | 1] [N, 3n + 4]: posing and its VJP are one product each (vertices())
         self._Z_ext = np.concatenate([self.Z, self.rest_vertices, np.ones((len(Z), 1))], axis=1)
         self._Z_ext_T = np.ascontiguousarray(self._Z_ext.T)
-        self._deformed = LastCall(self.deformed)
+        self._deformed = LastCall(self.deformed)  # the base class's composed path (tests, benchmarks)
         self._deformed_vjp = self.deformed_vjp
+        self._posing_last = LastCall(self._posing)  # vertices_vjp reuses vertices' A, D, R
         self._init_layout(n)
 
     def _deviation_matrix(self, H: np.ndarray) -> np.ndarray:
@@ -167,7 +168,7 @@ class HandleNJFModel(JacobianFieldModel):
         rot, trans, center)`` (the composition the base class evaluates) to rounding; with
         its VJP 1.2-1.9x faster per evaluation on the benchmark's NJF meshes
         (benchmarks/posing.py)."""
-        A = self._posing(params)[0]
+        A = self._posing_last(params)[0]
         L, N = A.shape[1] // 3, self._Z_ext.shape[0]
         return np.ascontiguousarray((self._Z_ext @ A).reshape(N, L, 3).transpose(1, 0, 2))
 
@@ -176,7 +177,7 @@ class HandleNJFModel(JacobianFieldModel):
 
         One product [Z | rest | 1]^T g gives per frame Z^T g_l [3n, 3], rest^T g_l [3, 3] and
         sum_n g_n [3]; everything else is per-frame 3x3 algebra."""
-        _, D, R, rot, center = self._posing(params)
+        _, D, R, rot, center = self._posing_last(params)
         g = np.asarray(g_vertices, dtype=np.float64)
         L, N, n = g.shape[0], g.shape[1], self.n_handles
         G = (self._Z_ext_T @ np.ascontiguousarray(g.transpose(1, 0, 2)).reshape(N, 3 * L)).reshape(-1, L, 3)

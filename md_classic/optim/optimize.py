@@ -189,12 +189,15 @@ def _few_blas_threads(fn):
 
 @_few_blas_threads
 def minimize_smooth(objective: Objective, basis: np.ndarray, options: SmoothOptions | None = None,
-                    progress: bool = True, start: np.ndarray | None = None) -> OptimizeResult:
+                    progress: bool = True, start: np.ndarray | None = None,
+                    go_on=None) -> OptimizeResult:
     """L-BFGS-B over basis coefficients [K, P] of a smooth objective (no ray casting inside).
 
     Each stage of ``options.schedule`` evaluates the objective with its robust penalty
     (``value_and_grad(..., robust=)``: Huber first, then a redescending penalty); each stage
     starts from the previous one's result. The objective itself is not modified.
+    go_on: optional ``go_on(stage, params [L, P]) -> bool``, asked after every stage but the
+    last (stage counts from 1); False ends the fit there (message ``stopped after stage N``).
     """
     opt = options or SmoothOptions()
     model = objective.model
@@ -252,6 +255,9 @@ def minimize_smooth(objective: Objective, basis: np.ndarray, options: SmoothOpti
             state["done"] = sum(it for _, it in opt.schedule[:si])
             bar.update(state["done"], stage=state["stage"] + " done", loss=v, force=True)
             if message == "time limit reached":
+                break
+            if go_on is not None and si < len(opt.schedule) and not go_on(si, expand(basis, coeffs, p_init)):
+                message = f"stopped after stage {si}"
                 break
     except KeyboardInterrupt:
         interrupted, message = True, "interrupted; best result so far kept"

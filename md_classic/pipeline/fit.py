@@ -733,7 +733,7 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
     pose, not the look-alikes, was wrong: an abrupt turn, fast parts at coarse resolution), the
     re-fit is discarded and the probe continues on all the tracked matches; where the re-fit
     renders REFIT_GIVE_UP_RATIO times worse than the probe after its first stage, it is
-    discarded there (:func:`_refit_unless_losing`). Returns the OptimizeResult;
+    discarded there (:func:`_checked_refit`). Returns the OptimizeResult;
     ``prob.lookalike`` records dropped_share, the render objectives (probe, refit_first_stage,
     refit unless given up) and which fit was kept.
 
@@ -749,22 +749,16 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis, rows, smooth_options)
     if probe.interrupted or probe.message == "time limit reached":
         return probe  # its best point is the best result so far
-    refit, abandoned = _refit_unless_losing(prob, refit_obj, fit_model, basis, smooth_options, probe, deadline)
+    try:
+        record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params)}
+    except KeyboardInterrupt:  # between two fits: keep the probe's result
+        probe.interrupted, probe.message = True, "interrupted; best result so far kept"
+        return probe
+    refit, verdict = _checked_refit(prob, refit_obj, fit_model, basis, smooth_options, deadline)
     record["kept"] = "refit"
-    if abandoned:
-        _say(cfg, "the re-fit without unseen vertices' matches renders far worse than the probe after its first "
-                  "stage: continuing the probe")
-    elif not (refit.interrupted or refit.message == "time limit reached"):
-        ro = record["render_objective"]
-        try:
-            if "refit" not in ro:
-                ro["refit"] = _render_objective(prob, fit_model, refit.params)
-        except KeyboardInterrupt:  # between two fits: keep the re-fit
-            refit.interrupted, refit.message = True, "interrupted; best result so far kept"
-        if ro.get("refit", -np.inf) >= ro["probe"]:
-            _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe: continuing the probe")
-            abandoned = True
-    if abandoned:
+    if verdict != "kept":
+        _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe"
+                  + (" already after its first stage" if verdict == "given up" else "") + ": continuing the probe")
         cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
                                progress=progress, start=probe.coeffs)
         record["kept"] = "tracked"
@@ -787,42 +781,34 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
 REFIT_GIVE_UP_RATIO = 1.3
 
 
-def _refit_unless_losing(prob: FitProblem, refit_obj, fit_model, basis, smooth_options, probe, deadline):
-    """The re-fit from the rest pose, stage by stage; after the first stage its render objective
-    is compared with the probe's (both recorded in ``prob.lookalike["render_objective"]``: probe,
-    refit_first_stage) and the re-fit stops where it is REFIT_GIVE_UP_RATIO times worse.
-    Returns (OptimizeResult, whether it stopped so). Splitting the schedule changes nothing:
-    each stage starts a fresh L-BFGS run from the previous stage's result either way."""
-    record, progress = prob.lookalike, prob.config.output.progress
-    schedule = tuple(smooth_options.schedule)
-    first = minimize_smooth(refit_obj, basis, replace(smooth_options, schedule=schedule[:1],
-                                                      time_limit=_remaining(deadline)), progress=progress)
-    if first.interrupted or first.message == "time limit reached":
-        return first, False
+def _checked_refit(prob: FitProblem, refit_obj, fit_model, basis, smooth_options, deadline):
+    """The re-fit from the rest pose, judged on the exact render objective against the probe's
+    (``prob.lookalike["render_objective"]["probe"]``, set by the caller). Returns
+    (OptimizeResult, verdict): ``"given up"`` where after its first stage it renders
+    REFIT_GIVE_UP_RATIO times the probe's (its later stages are not run), ``"worse"`` where the
+    whole re-fit renders no better than the probe, else ``"kept"`` (also when it was interrupted
+    or ran out of time: its best point is the best result so far). Records
+    ``refit_first_stage`` and ``refit`` beside ``probe``."""
+    ro = prob.lookalike["render_objective"]
+
+    def go_on(stage, params):  # judged after the first stage only
+        if stage > 1:
+            return True
+        ro["refit_first_stage"] = _render_objective(prob, fit_model, params)
+        return ro["refit_first_stage"] <= REFIT_GIVE_UP_RATIO * ro["probe"]
+
+    refit = minimize_smooth(refit_obj, basis, replace(smooth_options, time_limit=_remaining(deadline)),
+                            progress=prob.config.output.progress, go_on=go_on)
+    if refit.message == "stopped after stage 1":
+        return refit, "given up"
+    if refit.interrupted or refit.message == "time limit reached":
+        return refit, "kept"
     try:
-        record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params),
-                                      "refit_first_stage": _render_objective(prob, fit_model, first.params)}
-    except KeyboardInterrupt:  # between two fits: keep the re-fit's first stage
-        first.interrupted, first.message = True, "interrupted; best result so far kept"
-        return first, False
-    ro = record["render_objective"]
-    if len(schedule) == 1:
-        ro["refit"] = ro.pop("refit_first_stage")
-        return first, False
-    if ro["refit_first_stage"] > REFIT_GIVE_UP_RATIO * ro["probe"]:
-        return _stage_names(first, schedule), True
-    rest = minimize_smooth(refit_obj, basis, replace(smooth_options, schedule=schedule[1:],
-                                                     time_limit=_remaining(deadline)), progress=progress,
-                           start=first.coeffs)
-    return _stage_names(_chained(rest, [("", first, False)], ""), schedule), False
-
-
-def _stage_names(res, schedule):
-    """``res`` with its stages named by their place in the whole ``schedule`` ("matches 1/2
-    (huber)"), as one minimize_smooth over it names them, where the schedule ran in pieces."""
-    for i, st in enumerate(res.stages, 1):
-        st["stage"] = f"matches {i}/{len(schedule)} ({st['robust']})"
-    return res
+        ro["refit"] = _render_objective(prob, fit_model, refit.params)
+    except KeyboardInterrupt:  # between two fits: keep the re-fit
+        refit.interrupted, refit.message = True, "interrupted; best result so far kept"
+        return refit, "kept"
+    return refit, ("worse" if ro["refit"] >= ro["probe"] else "kept")
 
 
 def _chained(last, earlier, last_prefix: str):
