@@ -38,7 +38,7 @@ from .errors import InputError
 STATUSES = ("done", "failed", "rejected", "skipped")
 # Columns of results.parquet / results.csv, in order (see COLUMN_DOC).
 COLUMNS = ("job_id", "line", "status", "error", "wall_s", "loss", "mean_fit_error", "quality",
-           "quality_score", "flagged_frames", "output", "inputs_hash")
+           "quality_score", "quality_risk", "flagged_frames", "output", "inputs_hash")
 COLUMN_DOC = {
     "job_id": "the job's id (its output folder's name)",
     "line": "the job's line in the manifest (1-based; CSV: the file line of the row)",
@@ -49,6 +49,7 @@ COLUMN_DOC = {
     "mean_fit_error": "mean 1 - cos over frames (report.json mean_fit_error)",
     "quality": "ok / failed / not checked (report.json quality.ok)",
     "quality_score": "report.json quality.score (0..1, higher is better)",
+    "quality_risk": "report.json quality.risk (0 is best: render error over the unmoved mesh's plus self-intersection)",
     "flagged_frames": "how many frames the quality signal flagged",
     "output": "the job's output folder (absolute)",
     "inputs_hash": "sha256 of the input files' contents and the resolved options",
@@ -408,11 +409,13 @@ def _recorded_in_run(out: str, job_id: str, run_id: str):
     return {c: rec.get(c) for c in COLUMNS}
 
 
-def verdict(report: dict, reject_flagged: bool = True, min_quality_score: float | None = None):
+def verdict(report: dict, reject_flagged: bool = True, min_quality_score: float | None = None,
+            max_risk: float | None = None):
     """(status, reason or None, quality column) of a saved fit's report.
 
-    ``rejected`` when the quality signal flagged frames (``reject_flagged``) or its score is
-    below ``min_quality_score``; otherwise ``done``.
+    ``rejected`` when the quality signal flagged frames (``reject_flagged``), its score is
+    below ``min_quality_score`` or its risk above ``max_risk`` (a missing or NaN value fails
+    the test); otherwise ``done``.
     """
     q = report.get("quality") or {}
     if not q:
@@ -425,6 +428,10 @@ def verdict(report: dict, reject_flagged: bool = True, min_quality_score: float 
     if min_quality_score is not None and (score is None or score < min_quality_score):
         shown = "missing" if score is None else f"{score:.3f}"
         return "rejected", f"quality score {shown} below {min_quality_score}", column
+    risk = q.get("risk")
+    if max_risk is not None and not (risk is not None and risk <= max_risk):  # NaN fails too
+        shown = "missing" if risk is None else f"{risk:.3f}"
+        return "rejected", f"quality risk {shown} above {max_risk}", column
     return "done", None, column
 
 
@@ -464,7 +471,7 @@ def _malloc_for_numpy() -> None:
 
 
 def run_job(job: Job, out: str, reject_flagged: bool = True, min_quality_score: float | None = None,
-            run_id: str = "") -> dict:
+            run_id: str = "", max_risk: float | None = None) -> dict:
     """Run one job in this process (what each Dask task does) -> its results-table row.
 
     Bad inputs and errors become a ``failed`` row; a result finished by an earlier run a
@@ -489,7 +496,7 @@ def run_job(job: Job, out: str, reject_flagged: bool = True, min_quality_score: 
             # not fitted again; the error column says whether today's rule rejects it
             try:
                 with open(os.path.join(out_dir, "report.json"), encoding="utf-8") as fh:
-                    status, reason, _ = verdict(json.load(fh), reject_flagged, min_quality_score)
+                    status, reason, _ = verdict(json.load(fh), reject_flagged, min_quality_score, max_risk)
             except (OSError, ValueError):
                 status, reason = prev["status"], prev.get("error")
             row.update(status="skipped", error=f"rejected: {reason}" if status == "rejected" else None)
@@ -515,12 +522,13 @@ def run_job(job: Job, out: str, reject_flagged: bool = True, min_quality_score: 
     report["quality"] = q
     row.update(loss=float(report["loss"]), mean_fit_error=float(report["mean_fit_error"]),
                quality_score=None if q.get("score") is None else float(q["score"]),
+               quality_risk=None if q.get("risk") is None else float(q["risk"]),
                flagged_frames=len(q.get("flagged", [])) if q else None)
     if result.interrupted:
         row.update(status="failed", error="the fit was interrupted (best result so far written)",
                    quality=("ok" if q.get("ok") else "failed") if q else "not checked")
         return row
-    status, reason, column = verdict(report, reject_flagged, min_quality_score)
+    status, reason, column = verdict(report, reject_flagged, min_quality_score, max_risk)
     row.update(status=status, error=reason, quality=column)
     _write_json_atomic(_record_path(out, job.id), {**row, "run_id": run_id})
     return row
@@ -546,7 +554,8 @@ def write_table(rows: list[dict], out: str) -> tuple[str, str]:
     import pyarrow.parquet as pq
 
     types = {"line": pa.int64(), "wall_s": pa.float64(), "loss": pa.float64(),
-             "mean_fit_error": pa.float64(), "quality_score": pa.float64(), "flagged_frames": pa.int64()}
+             "mean_fit_error": pa.float64(), "quality_score": pa.float64(), "quality_risk": pa.float64(),
+             "flagged_frames": pa.int64()}
     schema = pa.schema([(c, types.get(c, pa.string())) for c in COLUMNS])
     table = pa.Table.from_pydict({c: [r.get(c) for r in rows] for c in COLUMNS}, schema=schema)
     paths = os.path.join(out, "results.parquet"), os.path.join(out, "results.csv")
@@ -668,7 +677,7 @@ class _Tally:
 
 def run(jobs, out, client=None, *, workers: int | None = None, scheduler: str | None = None,
         retries: int = 2, reject_flagged: bool = True, min_quality_score: float | None = None,
-        progress: bool = True, dashboard_address: str | None = "127.0.0.1:8787", base_dir=None,
+        max_risk: float | None = None, progress: bool = True, dashboard_address: str | None = "127.0.0.1:8787", base_dir=None,
         log=None) -> list[dict]:
     """Fit every job on Dask and write ``out/<job id>/`` plus ``out/results.{parquet,csv}``.
 
@@ -678,7 +687,7 @@ def run(jobs, out, client=None, *, workers: int | None = None, scheduler: str | 
     LocalCluster of ``workers`` processes); retries: re-runs of a job whose worker died (by the
     driver, once the cluster has a free worker; an existing cluster's own ``allowed-failures``
     applies before that); reject_flagged /
-    min_quality_score: the rejection rule (:func:`verdict`). Returns the rows in job order.
+    min_quality_score / max_risk: the rejection rule (:func:`verdict`). Returns the rows in job order.
     Ctrl-C (KeyboardInterrupt) cancels the rest, writes the table of the finished jobs and re-raises.
     """
     log = log or sys.stderr
@@ -720,7 +729,7 @@ def run(jobs, out, client=None, *, workers: int | None = None, scheduler: str | 
                 return False
             n = attempts.get(j.id, 0)
             attempts[j.id] = n + 1
-            f = client.submit(run_job, j, out, reject_flagged, min_quality_score, run_id, pure=False,
+            f = client.submit(run_job, j, out, reject_flagged, min_quality_score, run_id, max_risk, pure=False,
                               key=("md-classic-job", run_id, j.id, n))
             by_key[f.key] = j
             futures.append(f)
@@ -803,6 +812,9 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
                         "failed (default 2)")
     p.add_argument("--min-quality-score", type=float, default=None, metavar="S",
                    help="also reject fits whose quality score (0..1) is below S (default: off)")
+    p.add_argument("--max-risk", type=float, default=None, metavar="R",
+                   help="also reject fits whose quality risk is above R (0 is best; 1: the fit renders the "
+                        "video no better than the unmoved mesh; default: off)")
     p.add_argument("--keep-flagged", action="store_true",
                    help="do not reject fits whose quality check flagged frames (default: rejected)")
     p.add_argument("--dashboard-address", default="127.0.0.1:8787",
@@ -820,7 +832,7 @@ def run_batch(args) -> int:
     try:
         rows = run(args.manifest, args.out, workers=args.workers, scheduler=args.scheduler,
                    retries=args.retries, reject_flagged=not args.keep_flagged,
-                   min_quality_score=args.min_quality_score, progress=not args.quiet,
+                   min_quality_score=args.min_quality_score, max_risk=args.max_risk, progress=not args.quiet,
                    dashboard_address=args.dashboard_address)
     except KeyboardInterrupt:
         from . import interrupt

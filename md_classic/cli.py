@@ -71,12 +71,14 @@ def quality_summary(quality: dict, n_frames: int) -> tuple[str, str | None]:
     """(the summary's verdict, a warning line or None) of a fit's quality record."""
     if not quality:
         return "quality not checked", None
+    risk = quality.get("risk")
+    risk = "" if risk is None else f", risk {risk:.2f}"
     if quality.get("ok"):
-        return f"quality ok (score {quality.get('score', float('nan')):.2f})", None
+        return f"quality ok (score {quality.get('score', float('nan')):.2f}{risk})", None
     flagged = quality.get("flagged", [])
     reasons = sorted({r for fr in quality.get("frames", []) for r in fr.get("flags", [])})
     shown = ", ".join(str(x) for x in flagged[:12]) + (", ..." if len(flagged) > 12 else "")
-    return (f"quality FAILED ({len(flagged)} of {n_frames} frames flagged)",
+    return (f"quality FAILED ({len(flagged)} of {n_frames} frames flagged{risk})",
             f"quality check failed: frame(s) {shown} of {n_frames} flagged ({'; '.join(reasons)}); "
             f"see \"quality\" in report.json")
 

@@ -133,6 +133,7 @@ def test_first_run_table(runs):
         rep = json.loads((out / jid / "report.json").read_text())
         assert float(r["loss"]) == pytest.approx(rep["loss"]) and np.isfinite(float(r["loss"]))
         assert float(r["mean_fit_error"]) == pytest.approx(rep["mean_fit_error"])
+        assert float(r["quality_risk"]) == pytest.approx(rep["quality"]["risk"]) and float(r["quality_risk"]) >= 0
         assert float(r["wall_s"]) > 0 and r["output"] == str(out / jid)
         assert len(r["inputs_hash"]) == 64 and r["line"] == str([j["id"] for j in JOBS].index(jid) + 1)
     for jid in ("good_a", "good_b", "crash"):
@@ -288,6 +289,18 @@ def test_out_folder_of_the_user_is_refused(assets, tmp_path):
     assert os.listdir(mine) == ["notes.txt"] and (mine / "notes.txt").read_text() == "keep me"
 
 
+def test_max_risk_rejects_a_fit_and_keeps_its_outputs(assets, tmp_path):
+    """run_job (one Dask task's work, here in this process) with --max-risk below the fit's risk."""
+    job = batch.jobs_from_records([_job("a", id="risky", no_preview=True)], assets)[0]
+    out = tmp_path / "out"
+    batch._prepare_out(str(out))  # what run() does before its first job
+    row = batch.run_job(job, str(out), max_risk=0.0)
+    rep = json.loads((out / "risky" / "report.json").read_text())
+    assert row["status"] == "rejected" and row["quality"] == "ok"
+    assert row["error"] == f"quality risk {rep['quality']['risk']:.3f} above 0.0"
+    assert row["quality_risk"] == pytest.approx(rep["quality"]["risk"])
+
+
 def test_verdict_rule():
     ok = {"quality": {"ok": True, "score": 0.2, "flagged": []}}
     bad = {"quality": {"ok": False, "score": 0.9, "flagged": [3]}}
@@ -296,3 +309,9 @@ def test_verdict_rule():
     assert batch.verdict(bad)[:2] == ("rejected", "quality check failed: 1 frame(s) flagged [3]")
     assert batch.verdict(bad, reject_flagged=False) == ("done", None, "failed")
     assert batch.verdict({}) == ("done", None, "not checked")
+    risky = {"quality": {"ok": True, "score": 0.9, "flagged": [], "risk": 0.8}}
+    assert batch.verdict(risky, max_risk=0.9) == ("done", None, "ok")
+    assert batch.verdict(risky, max_risk=0.5) == ("rejected", "quality risk 0.800 above 0.5", "ok")
+    assert batch.verdict(ok, max_risk=0.5)[:2] == ("rejected", "quality risk missing above 0.5")
+    nan = {"quality": {"ok": True, "score": 0.9, "flagged": [], "risk": float("nan")}}
+    assert batch.verdict(nan, max_risk=0.5)[0] == "rejected"

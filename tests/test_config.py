@@ -291,6 +291,8 @@ def test_summary_prints_the_quality_verdict_and_strict_fails(inputs, tmp_path, c
     assert main(_fit_args(p, tmp_path / "ok", "--quiet")) == 0
     out = capsys.readouterr()
     assert "quality ok" in out.out and "warning" not in out.err
+    risk = json.loads((tmp_path / "ok" / "report.json").read_text())["quality"]["risk"]
+    assert f"risk {risk:.2f})" in out.out
     # a video with two frames of another object's features fails the quality check
     rng = np.random.default_rng(0)
     feats = case.features.copy()
@@ -300,6 +302,8 @@ def test_summary_prints_the_quality_verdict_and_strict_fails(inputs, tmp_path, c
     assert main(_fit_args(bad, tmp_path / "bad", "--quiet")) == 0
     out = capsys.readouterr()
     assert "quality FAILED" in out.out
+    bad_risk = json.loads((tmp_path / "bad" / "report.json").read_text())["quality"]["risk"]
+    assert f"flagged, risk {bad_risk:.2f})" in out.out and bad_risk > risk
     assert re.search(r"md-classic: warning: quality check failed: frame\(s\) .*2.* flagged", out.err), out.err
     assert main(_fit_args(bad, tmp_path / "strict", "--quiet", "--strict")) == 3
     assert (tmp_path / "strict" / "report.json").exists()  # written all the same

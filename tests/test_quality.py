@@ -17,13 +17,36 @@ def _fit(case, feats):
                smooth_options=SmoothOptions(schedule=(("huber", 40), ("geman_mcclure", 40))))
 
 
-def test_clean_video_is_not_flagged(case):
-    q = _fit(case, case.features).extra["quality"]
+@pytest.fixture(scope="module")
+def clean(case):
+    return _fit(case, case.features).extra["quality"]
+
+
+def test_clean_video_is_not_flagged(clean):
+    q = clean
     assert q["ok"] and q["flagged"] == [], q["frames"]
     assert all(f["inlier_share"] > 0.5 for f in q["frames"][1:])
+    # the fit explains most of what the unmoved mesh leaves unexplained
+    assert 0.0 <= q["relative_render_error"] < 0.3
+    assert q["frames"][0]["static_cosine"] == pytest.approx(q["frames"][0]["cosine"])  # the reference pose
+    assert all(f["static_cosine"] < f["cosine"] for f in q["frames"][2:])
 
 
-def test_swapped_in_features_are_flagged(case):
+def test_relative_render_error_is_the_ratio_over_the_other_frames():
+    from md_classic.matching.quality import relative_render_error
+
+    fit_error = np.array([0.0, 0.1, np.nan, 0.3])
+    static = np.array([0.5, 0.4, 0.2, 0.2])
+    # frame 0 is the reference, frame 2 has no fit error: (0.1 + 0.3) / (0.4 + 0.2)
+    assert relative_render_error(fit_error, static, 0) == pytest.approx(0.4 / 0.6)
+    assert relative_render_error(fit_error, static, 1) == pytest.approx(0.3 / 0.7)
+    assert relative_render_error(static, static, 0) == pytest.approx(1.0)  # not moving
+    assert np.isnan(relative_render_error(np.array([0.1, np.nan]), np.array([0.1, 0.2]), 0))
+    assert relative_render_error(np.array([0.0, 0.0]), np.array([0.0, 0.0]), 0) == 0.0
+    assert relative_render_error(np.array([0.0, 0.1]), np.array([0.0, 0.0]), 0) == np.inf
+
+
+def test_swapped_in_features_are_flagged(case, clean):
     """Frames whose features come from another object's video are flagged."""
     other = render_feature_video(case.gt_frames, case.faces, feature_field(case.vertices, 16, seed=7),
                                  case.camera, case.feature_size, supersample=4)
@@ -32,13 +55,15 @@ def test_swapped_in_features_are_flagged(case):
     q = _fit(case, feats).extra["quality"]
     assert {5, 11} <= set(q["flagged"]), q["frames"]
     assert len(q["flagged"]) <= 4
+    assert q["risk"] > 2 * clean["risk"]  # frames no motion of this mesh can render
 
 
-def test_shuffled_frames_are_flagged(case):
+def test_shuffled_frames_are_flagged(case, clean):
     feats = case.features.copy()
     feats[[3, 13]] = case.features[[13, 3]]
     q = _fit(case, feats).extra["quality"]
     assert {3, 13} & set(q["flagged"]), q["frames"]
+    assert q["risk"] > 2 * clean["risk"]
 
 
 def test_a_part_that_vanishes_from_the_features_is_flagged_in_those_frames():

@@ -33,6 +33,13 @@ def test_fast_render_loss_equals_simple_path():
     img, buf = render_simple(R, F, Vs[1], cam)
     d = cosine_distance(img, unit_features(feats[1]).reshape(h, w, A))
     assert abs(d[buf.mask].mean() - fe[1]) < 1e-5
+    # the unmoved mesh's error (one cast for every frame) equals fit_error of that pose repeated
+    casts = obj.n_casts
+    static = obj.static_error(p[1])
+    assert obj.n_casts == casts + 1
+    np.testing.assert_allclose(static, obj.fit_error(np.tile(p[1], (L, 1))), rtol=1e-12, atol=1e-14)
+    rgb = ReferenceObjective(model, cam, feats, R, render_loss="mse")  # the RGB baseline's distance too
+    np.testing.assert_allclose(rgb.static_error(p[2]), rgb.fit_error(np.tile(p[2], (L, 1))), rtol=1e-12)
 
 
 def test_reprojection_visibility_and_features():

@@ -74,6 +74,8 @@ def test_save_writes_report_html_beside_report_json(fitted):
     assert (out / "preview.mp4").exists() == (pv["mp4"] is not None)
     assert sorted(rep["files"]) == sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir())
     assert SWAPPED in rep["quality"]["flagged"]  # the fixture's corrupted frame is flagged
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert f"<td>quality risk (0 is best)</td><td>{rep['quality']['risk']:.4g}</td>" in page
     assert pv["still_frame"] == rep["quality"]["flagged"][0]
 
 

@@ -12,6 +12,10 @@ proposed filter). Three signals, all available after any fit:
 
 A frame is flagged when its inlier share or its final cosine falls far below the fit's median,
 or its residual exceeds ``max_residual`` pixels. The reference frame is never flagged.
+
+Per fit, ``score`` summarises the matches and ``risk`` (:func:`plausibility`) ranks fits by how
+wrong they are likely to be: the render error relative to the unmoved mesh's plus the mesh's
+self-intersection.
 """
 from __future__ import annotations
 
@@ -146,8 +150,34 @@ def body_rotation_steps(fit_vertices: np.ndarray) -> np.ndarray:
     return out
 
 
+def relative_render_error(fit_error: np.ndarray, static_error: np.ndarray, reference_frame: int) -> float:
+    """The fit's render error over that of the unmoved mesh: ``sum fit_error[l] / sum
+    static_error[l]`` over the frames other than the reference frame where both are finite
+    (fit_error, static_error: [L] mean ``1 - cos`` of the fit and of the reference pose held
+    still). 0: the rendering matches the video; 1: no better than not moving; above 1: worse.
+    NaN when no frame has both; +inf when the unmoved mesh renders the video exactly and the
+    fit does not.
+
+    Why relative: how well a fit can match a video's features depends on the asset and the
+    video (thin limbs, noise, resolution), and so does its absolute render error; the error
+    the unmoved mesh leaves measures how much there was to explain. Over the issue-14 benchmark
+    fits this ratio ranks them by their true error (MPJPE or PVE over the static pose's) with
+    Spearman 0.76-0.78 against 0.46-0.49 for the match-only risk (docs/issue14_realistic_features.md).
+    """
+    fe, fe0 = np.asarray(fit_error, np.float64), np.asarray(static_error, np.float64)
+    keep = np.isfinite(fe) & np.isfinite(fe0)
+    keep[reference_frame] = False
+    if not keep.any():
+        return float("nan")
+    num, den = float(fe[keep].sum()), float(fe0[keep].sum())
+    if den <= 0.0:
+        return 0.0 if num <= 0.0 else float("inf")
+    return num / den
+
+
 def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, matches, vertex_features,
-                 features, camera: Camera, reference_frame: int, *, max_penetration: float = 0.02,
+                 features, camera: Camera, reference_frame: int, *, static_error: np.ndarray | None = None,
+                 max_penetration: float = 0.02,
                  min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0, lost_cosine: float = 0.5,
                  max_lost_rise: float = 0.06) -> dict:
     """Add the plausibility signals to a :func:`frame_quality` record (in place, returned).
@@ -162,9 +192,12 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     is below ``lost_cosine`` rises more than ``max_lost_rise`` above its median over the clip
     ("part of the object does not match the video": a part that vanished from the features, as
     in the issue-14 dropout variant, where it rises by 0.07-0.12 against at most 0.02 in the
-    other frames of the procedural rigs). ``risk`` (higher = worse, no ground truth):
-    ``1 - score`` plus the mean excess interpenetration (x10) and the mean fitted-cosine loss;
-    ``score`` is multiplied by ``1 - risk``'s plausibility part.
+    other frames of the procedural rigs). ``risk`` (higher = worse, no ground truth): the
+    :func:`relative_render_error` (``static_error`` [L]: the per-frame fit error of the reference
+    pose held still; without it the risk is NaN) plus the mean excess interpenetration (x10):
+    the render error alone ranks fits of the exact render objective poorly (Spearman 0.27 over 21
+    benchmark fits: they match the rendering also where the pose is wrong), with the
+    interpenetration 0.71. Per frame, ``static_cosine`` is the unmoved mesh's cosine.
     """
     pen = interpenetration(fit_vertices, faces)
     pen = np.maximum(pen - pen[reference_frame], 0.0)
@@ -176,7 +209,10 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     fc_top = float(np.quantile(fc[others], 0.9)) if others else 1.0
     turn = np.degrees(body_rotation_steps(fit_vertices))
     lost_ref = float(np.median(lost[others])) if others else 0.0
+    static = None if static_error is None else np.asarray(static_error, np.float64)
     for l, rec in enumerate(quality["frames"]):
+        if static is not None:
+            rec["static_cosine"] = float(1.0 - static[l]) if np.isfinite(static[l]) else None
         rec["interpenetration"] = float(pen[l])
         rec["fitted_cosine"] = float(fc[l])
         rec["turn_deg"] = float(turn[l])
@@ -197,7 +233,10 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     quality["ok"] = not quality["flagged"]
     cos_loss = float(np.mean(np.maximum(fc_top - fc[others], 0.0))) if others else 0.0
     implausible = 10.0 * float(np.mean(pen[others])) if others else 0.0
-    quality["risk"] = float((1.0 - quality["score"]) + implausible + cos_loss)
+    fit_error = np.array([np.nan if rec["cosine"] is None else 1.0 - rec["cosine"] for rec in quality["frames"]])
+    relative = (float("nan") if static is None else relative_render_error(fit_error, static, reference_frame))
+    quality["relative_render_error"] = relative
+    quality["risk"] = float(relative + implausible)
     quality["plausibility"] = {"mean_interpenetration": float(np.mean(pen[others])) if others else 0.0,
                                "fitted_cosine_median": fc_ref, "fitted_cosine_loss": cos_loss,
                                "max_turn_deg": float(turn.max())}

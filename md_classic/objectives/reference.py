@@ -154,6 +154,12 @@ class ReferenceObjective:
         """Ray-cast the rendered faces of one posed mesh [N, 3] and fix the face ids."""
         ids = cast_face_ids(vertices, self.faces[self.render_faces], self.camera, self.backend,
                             rays=(self.origin, self.dirs)).ravel()
+        self.n_casts += 1
+        return self._frame_cast(ids, frame)
+
+    def _frame_cast(self, ids: np.ndarray, frame: int) -> FrameCast:
+        """The FrameCast of frame ``frame`` for the per-pixel rendered-face ids [h*w] (-1:
+        background) of a cast: the face-id constants against that frame's features."""
         pixels = np.flatnonzero(ids >= 0)
         local = ids[pixels]
         faces = self.render_faces[local]
@@ -164,7 +170,6 @@ class ReferenceObjective:
             t /= np.maximum(np.linalg.norm(t, axis=1, keepdims=True), EPS)
         s = pixel_target_dots(self.reference.vertex_features, tri, t)
         bd = self.background_distance[frame]
-        self.n_casts += 1
         c = FrameCast(pixels, faces, tri, s, self.gram[local], float(bd.sum() - bd[pixels].sum()))
         if self.render_loss == "mse":
             c.target_sq = self.target_sq[frame][pixels]
@@ -244,6 +249,25 @@ class ReferenceObjective:
         """The exact objective (casts at ``params``) over ``frames``: (value, terms)."""
         v, _, terms = self.value_and_grad(params, frames=frames, robust=robust, grad=False)
         return v, terms
+
+    def static_error(self, params: np.ndarray) -> np.ndarray:
+        """[L] :meth:`fit_error` of one pose held still in every frame (params [P], e.g. the
+        model's ``p_init``: the mesh left unmoved), from one ray cast: the face ids and
+        barycentrics are the same in every frame, only the features differ."""
+        V = self.model.vertices(np.asarray(params, np.float64)[None])[0]
+        ids = cast_face_ids(V, self.faces[self.render_faces], self.camera, self.backend,
+                            rays=(self.origin, self.dirs)).ravel()
+        self.n_casts += 1
+        out = np.full(self.n_frames, np.nan)
+        lam = None
+        for l in range(self.n_frames):
+            c = self._frame_cast(ids, l)
+            if not len(c.pixels):
+                break  # nothing rendered: the same in every frame
+            if lam is None:
+                lam = ray_barycentrics(self.origin, self.dirs[c.pixels], V[c.tri])
+            out[l] = float(np.mean(self._distance(lam, c.s, c.gram, c.target_sq)))
+        return out
 
     def fit_error(self, params: np.ndarray, casts: CastSet | None = None) -> np.ndarray:
         """[L] mean ``1 - cos`` (``"mse"``: squared error / A) over each frame's rendered

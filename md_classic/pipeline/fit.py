@@ -62,7 +62,8 @@ class FitResult:
     timings: seconds per stage. objective: the objective minimised; config: the resolved
     :class:`~md_classic.config.FitConfig` (``config.presets``: the presets applied);
     match_stats: per-frame match statistics; quality: the fit-quality verdict
-    (:func:`md_classic.matching.quality.frame_quality`: ``ok``, ``flagged``, ``score``, ``frames``);
+    (:func:`md_classic.matching.quality.frame_quality` and ``plausibility``: ``ok``, ``flagged``,
+    ``score``, ``risk``, ``relative_render_error``, ``frames``);
     correspondence: the correspondence fit's record (None for the reference objective);
     refinement_terms: the refinement's terms (``correspondence+render``); tracks: {points,
     used_share} of user tracks (None: feature matches); view_match_stats: match statistics of
@@ -840,9 +841,11 @@ def _finalise(prob: FitProblem, res, record, refinement_terms) -> FitResult:
     res.n_casts = ref_obj.n_casts
     fit_vertices = anim.vertices(res.params)
     fit_error = ref_obj.fit_error(res.params, final_casts)
+    # the unmoved mesh's error in every frame: what the fit had to explain (the quality risk)
+    static_error = ref_obj.static_error(anim.p_init)
     quality = frame_quality(prob.matches, fit_vertices, prob.camera, fit_error, prob.reference_frame)
     plausibility(quality, fit_vertices, anim.faces, prob.matches, prob.reference.vertex_features, prob.features,
-                 prob.camera, prob.reference_frame)
+                 prob.camera, prob.reference_frame, static_error=static_error)
     vertices = ((fit_vertices - built.offset) / built.scale).astype(np.float32)
     timings = prob.timings
     timings["finalise"] = time.perf_counter() - t

@@ -217,7 +217,9 @@ def render_report_html(report: dict, gif: bytes | None = None, still: np.ndarray
                ("frames", L), ("vertices / faces", f"{report.get('n_vertices')} / {report.get('n_faces')}"),
                ("reference frame", ref), ("loss", report.get("loss")),
                ("mean fit error (1 - cos)", report.get("mean_fit_error")),
-               ("quality score", q.get("score")), ("fps", report.get("fps")),
+               ("quality score (0..1, higher is better)", q.get("score")),
+               ("quality risk (0 is best)", q.get("risk")),
+               ("render error over the unmoved mesh's", q.get("relative_render_error")), ("fps", report.get("fps")),
                ("message", report.get("message")), ("interrupted", report.get("interrupted"))]
     summary_html = "<table class='summary'>" + "".join(
         f"<tr><td>{_e(k)}</td><td>{_fmt(v)}</td></tr>" for k, v in summary) + "</table>"
@@ -250,6 +252,7 @@ def render_report_html(report: dict, gif: bytes | None = None, still: np.ndarray
                      "match inlier share": m.get("inlier_share"), "match median cos": m.get("median_cos"),
                      "match median fb px": m.get("median_fb_px"),
                      "fitted residual px": r.get("median_residual_px"), "rendered cos": r.get("cosine"),
+                     "unmoved mesh's cos": r.get("static_cosine"),
                      "flags": "; ".join(r.get("flags") or []) or ("reference" if l == ref else "ok")})
     frames_html = _table(rows, table_id="frames", row_class=lambda r: "flagged" if r["frame"] in flagged
                          else ("reference" if r["frame"] == ref else ""))
