@@ -176,7 +176,7 @@ def relative_render_error(fit_error: np.ndarray, static_error: np.ndarray, refer
 
 
 def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, matches, vertex_features,
-                 features, camera: Camera, reference_frame: int, *, static_error: np.ndarray | None = None,
+                 features, camera: Camera, reference_frame: int, *, static_error: np.ndarray,
                  max_penetration: float = 0.02,
                  min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0, lost_cosine: float = 0.5,
                  max_lost_rise: float = 0.06) -> dict:
@@ -194,10 +194,11 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     in the issue-14 dropout variant, where it rises by 0.07-0.12 against at most 0.02 in the
     other frames of the procedural rigs). ``risk`` (higher = worse, no ground truth): the
     :func:`relative_render_error` (``static_error`` [L]: the per-frame fit error of the reference
-    pose held still; without it the risk is NaN) plus the mean excess interpenetration (x10):
-    the render error alone ranks fits of the exact render objective poorly (Spearman 0.27 over 21
-    benchmark fits: they match the rendering also where the pose is wrong), with the
-    interpenetration 0.71. Per frame, ``static_cosine`` is the unmoved mesh's cosine.
+    pose held still, :meth:`ReferenceObjective.static_error`) plus the mean excess
+    interpenetration (x10): the render error alone ranks fits of the exact render objective
+    poorly (Spearman 0.45 over 40 benchmark fits: they match the rendering also where the pose is
+    wrong), with the interpenetration 0.72. Per frame, ``static_cosine`` is the unmoved mesh's
+    cosine.
     """
     pen = interpenetration(fit_vertices, faces)
     pen = np.maximum(pen - pen[reference_frame], 0.0)
@@ -209,10 +210,9 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     fc_top = float(np.quantile(fc[others], 0.9)) if others else 1.0
     turn = np.degrees(body_rotation_steps(fit_vertices))
     lost_ref = float(np.median(lost[others])) if others else 0.0
-    static = None if static_error is None else np.asarray(static_error, np.float64)
+    static = np.asarray(static_error, np.float64)
     for l, rec in enumerate(quality["frames"]):
-        if static is not None:
-            rec["static_cosine"] = float(1.0 - static[l]) if np.isfinite(static[l]) else None
+        rec["static_cosine"] = float(1.0 - static[l]) if np.isfinite(static[l]) else None
         rec["interpenetration"] = float(pen[l])
         rec["fitted_cosine"] = float(fc[l])
         rec["turn_deg"] = float(turn[l])
@@ -234,7 +234,7 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     cos_loss = float(np.mean(np.maximum(fc_top - fc[others], 0.0))) if others else 0.0
     implausible = 10.0 * float(np.mean(pen[others])) if others else 0.0
     fit_error = np.array([np.nan if rec["cosine"] is None else 1.0 - rec["cosine"] for rec in quality["frames"]])
-    relative = (float("nan") if static is None else relative_render_error(fit_error, static, reference_frame))
+    relative = relative_render_error(fit_error, static, reference_frame)
     quality["relative_render_error"] = relative
     quality["risk"] = float(relative + implausible)
     quality["plausibility"] = {"mean_interpenetration": float(np.mean(pen[others])) if others else 0.0,
