@@ -26,6 +26,7 @@ import csv
 import hashlib
 import io
 import json
+import math
 import os
 import re
 import sys
@@ -829,6 +830,10 @@ def run_batch(args) -> int:
         raise InputError(None, f"--workers must be >= 1, got {args.workers}")
     if args.retries < 0:
         raise InputError(None, f"--retries must be >= 0, got {args.retries}")
+    if args.max_risk is not None and not (math.isfinite(args.max_risk) and args.max_risk >= 0):
+        raise InputError(None, f"--max-risk must be a number >= 0, got {args.max_risk}")
+    if args.min_quality_score is not None and not math.isfinite(args.min_quality_score):
+        raise InputError(None, f"--min-quality-score must be a number, got {args.min_quality_score}")
     try:
         rows = run(args.manifest, args.out, workers=args.workers, scheduler=args.scheduler,
                    retries=args.retries, reject_flagged=not args.keep_flagged,

@@ -242,6 +242,17 @@ def test_manifest_errors_name_the_file_and_line(tmp_path, capsys, bad, problem):
     assert not out.exists()  # validated before anything is written
 
 
+@pytest.mark.parametrize("flag", [["--max-risk", "nan"], ["--max-risk", "-1"], ["--max-risk", "inf"],
+                                  ["--min-quality-score", "nan"]])
+def test_bad_rejection_thresholds_exit_2_before_anything_runs(tmp_path, capsys, flag):
+    m = _write(tmp_path / "jobs.jsonl", [_job("a")])
+    out = tmp_path / "out"
+    assert main(["batch", str(m), "--out", str(out), *flag]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and flag[0] in err and "Traceback" not in err
+    assert not out.exists()
+
+
 def test_csv_manifest_paths_views_and_switches(tmp_path):
     (tmp_path / "sub").mkdir()
     m = tmp_path / "sub" / "jobs.csv"
