@@ -846,7 +846,19 @@ def run_batch(args) -> int:
     c = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
     print(f"md-classic batch: {len(rows)} jobs: {c['done']} done, {c['failed']} failed, "
           f"{c['rejected']} rejected, {c['skipped']} skipped -> {os.path.join(os.path.abspath(args.out), 'results.csv')}")
+    riskiest = riskiest_jobs(rows)
+    if riskiest:
+        print("md-classic batch: highest quality risk (review first): "
+              + ", ".join(f"{r['job_id']} {r['quality_risk']:.2f}" for r in riskiest))
     for r in rows:
         if r["status"] == "failed":
             print(f"md-classic batch: {r['job_id']} failed: {r['error']}", file=sys.stderr)
     return 4 if c["failed"] else 0
+
+
+def riskiest_jobs(rows: list[dict], n: int = 5) -> list[dict]:
+    """The ``n`` rows with the highest finite ``quality_risk`` among the accepted jobs (done,
+    or skipped and not rejected by today's rule), highest first: the fits to look at first."""
+    kept = [r for r in rows if (r.get("status") == "done" or (r.get("status") == "skipped" and not r.get("error")))
+            and r.get("quality_risk") is not None and math.isfinite(float(r["quality_risk"]))]
+    return sorted(kept, key=lambda r: -float(r["quality_risk"]))[:n]

@@ -180,6 +180,10 @@ def test_second_run_skips_finished_jobs(runs):
     assert t2["corrupt"]["error"] == t1["corrupt"]["error"]
     assert "corrupt failed:" in runs["stderr2"] and "features.npy" in runs["stderr2"]
     assert "5 jobs: 1 done, 1 failed, 0 rejected, 3 skipped" in runs["stdout2"]
+    # the accepted fits, highest risk first (the rejected one is not listed)
+    accepted = sorted(("good_a", "good_b", "crash"), key=lambda j: -float(t2[j]["quality_risk"]))
+    listed = ", ".join(f"{j} {float(t2[j]['quality_risk']):.2f}" for j in accepted)
+    assert f"highest quality risk (review first): {listed}\n" in runs["stdout2"]
     assert "local Dask cluster" not in runs["stderr2"]  # an existing cluster: none started
 
 
