@@ -610,10 +610,22 @@ def local_cluster(n_workers: int | None = None, retries: int = 2, dashboard_addr
                 # (an idle worker's CPU use fell from 2.9% to 1.9% of a core without it)
                 "distributed.worker.profile.interval": "100ms"}
     extra = {} if dashboard_address else {"scheduler_kwargs": {"dashboard": False}}
-    with dask.config.set(settings):
-        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                            dashboard_address=dashboard_address or "127.0.0.1:0",
-                            env={**WORKER_ENV, **(env or {})}, **extra)
+    # Dask lets this process's own values of pre-spawn-environ's variables win over the config
+    # (a shell with OPENBLAS_NUM_THREADS=2 gave every worker two BLAS threads): the nannies read
+    # them once, when created, so set them here for that moment and restore them after.
+    saved = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)
+    try:
+        with dask.config.set(settings):
+            return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                dashboard_address=dashboard_address or "127.0.0.1:0",
+                                env={**WORKER_ENV, **(env or {})}, **extra)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _warm_up() -> None:

@@ -87,36 +87,42 @@ def runs(assets, tmp_path_factory):
     out = work / "out"
     marker = work / "crash.marker"
     hook = {batch.TEST_EXIT_ENV: f"crash:{marker},doomed:"}
-    with batch.local_cluster(2, retries=1, dashboard_address=None, env=hook) as cluster, Client(cluster) as client:
-        workers_env = client.run(os.environ.get, "OPENBLAS_NUM_THREADS")
-        workers_trim = client.run(os.environ.get, "MALLOC_TRIM_THRESHOLD_")
-        workers_blas = client.run(blas_thread_counts)
-        hosts = list(client.scheduler_info()["workers"])
-        rows1 = batch.run(str(manifest), out, client=client, progress=False)
-        table1 = _read_csv(out / "results.csv")
-        parquet1 = pq.read_table(out / "results.parquet").to_pylist()
-        mtimes = {j: os.stat(out / j / "report.json").st_mtime_ns for j in ("good_a", "rejected", "crash")}
-        # the same jobs but "doomed" as CSV, in another order, good_b with another option
-        csv_manifest = assets / "jobs.csv"
-        cols = ["id", "mesh", "camera", "features", "stages", "max_recasts", "basis", "no_preview"]
-        with open(csv_manifest, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=cols)
-            w.writeheader()
-            for j in reversed(JOBS[:-1]):
-                j = {**j, "basis": 4} if j["id"] == "good_b" else j
-                w.writerow({c: j.get(c, "") for c in cols})
-        stdout, stderr = io.StringIO(), io.StringIO()
-        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-            rc2 = main(["batch", str(csv_manifest), "--out", str(out), "--scheduler", cluster.scheduler_address])
+    # a shell that asks for two BLAS threads: the workers still get one each, and this
+    # process keeps its own value
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OPENBLAS_NUM_THREADS", "2")
+        with batch.local_cluster(2, retries=1, dashboard_address=None, env=hook) as cluster, \
+                Client(cluster) as client:
+            driver_env = os.environ.get("OPENBLAS_NUM_THREADS")
+            workers_env = client.run(os.getenv, "OPENBLAS_NUM_THREADS")  # os.getenv runs in the worker
+            workers_trim = client.run(os.getenv, "MALLOC_TRIM_THRESHOLD_")
+            workers_blas = client.run(blas_thread_counts)
+            hosts = list(client.scheduler_info()["workers"])
+            rows1 = batch.run(str(manifest), out, client=client, progress=False)
+            table1 = _read_csv(out / "results.csv")
+            parquet1 = pq.read_table(out / "results.parquet").to_pylist()
+            mtimes = {j: os.stat(out / j / "report.json").st_mtime_ns for j in ("good_a", "rejected", "crash")}
+            # the same jobs but "doomed" as CSV, in another order, good_b with another option
+            csv_manifest = assets / "jobs.csv"
+            cols = ["id", "mesh", "camera", "features", "stages", "max_recasts", "basis", "no_preview"]
+            with open(csv_manifest, "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=cols)
+                w.writeheader()
+                for j in reversed(JOBS[:-1]):
+                    j = {**j, "basis": 4} if j["id"] == "good_b" else j
+                    w.writerow({c: j.get(c, "") for c in cols})
+            stdout, stderr = io.StringIO(), io.StringIO()
+            with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+                rc2 = main(["batch", str(csv_manifest), "--out", str(out), "--scheduler", cluster.scheduler_address])
     return {"out": out, "rows1": rows1, "table1": table1, "parquet1": parquet1, "marker": marker,
-            "workers_env": workers_env, "workers_trim": workers_trim, "workers_blas": workers_blas, "hosts": hosts, "mtimes": mtimes,
+            "driver_env": driver_env, "workers_env": workers_env, "workers_trim": workers_trim, "workers_blas": workers_blas, "hosts": hosts, "mtimes": mtimes,
             "rc2": rc2, "stdout2": stdout.getvalue(), "stderr2": stderr.getvalue(),
             "table2": _read_csv(out / "results.csv")}
 
 
 def test_cluster_is_local_processes_with_one_blas_thread(runs):
     assert len(runs["hosts"]) == 2 and all(h.startswith("tcp://127.0.0.1:") for h in runs["hosts"])
-    assert set(runs["workers_env"].values()) == {"1"}
+    assert set(runs["workers_env"].values()) == {"1"} and runs["driver_env"] == "2"
     # not Dask's default MALLOC_TRIM_THRESHOLD_ (it makes every fit slower, docs/batch.md)
     assert set(runs["workers_trim"].values()) == {os.environ.get("MALLOC_TRIM_THRESHOLD_")}
     assert all(set(c) <= {1} for c in runs["workers_blas"].values())
