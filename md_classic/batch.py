@@ -704,6 +704,11 @@ def run(jobs, out, client=None, *, workers: int | None = None, scheduler: str | 
     Ctrl-C (KeyboardInterrupt) cancels the rest, writes the table of the finished jobs and re-raises.
     """
     log = log or sys.stderr
+    # the rejection rule, before anything is read or written (NaN would reject every fit)
+    if max_risk is not None and not (math.isfinite(max_risk) and max_risk >= 0):
+        raise InputError(None, f"--max-risk must be a number >= 0, got {max_risk}")
+    if min_quality_score is not None and not math.isfinite(min_quality_score):
+        raise InputError(None, f"--min-quality-score must be a number, got {min_quality_score}")
     if isinstance(jobs, (str, os.PathLike)):
         jobs = read_manifest(jobs)
     else:
@@ -842,10 +847,6 @@ def run_batch(args) -> int:
         raise InputError(None, f"--workers must be >= 1, got {args.workers}")
     if args.retries < 0:
         raise InputError(None, f"--retries must be >= 0, got {args.retries}")
-    if args.max_risk is not None and not (math.isfinite(args.max_risk) and args.max_risk >= 0):
-        raise InputError(None, f"--max-risk must be a number >= 0, got {args.max_risk}")
-    if args.min_quality_score is not None and not math.isfinite(args.min_quality_score):
-        raise InputError(None, f"--min-quality-score must be a number, got {args.min_quality_score}")
     try:
         rows = run(args.manifest, args.out, workers=args.workers, scheduler=args.scheduler,
                    retries=args.retries, reject_flagged=not args.keep_flagged,

@@ -176,8 +176,8 @@ def relative_render_error(fit_error: np.ndarray, static_error: np.ndarray, refer
 
 
 def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, matches, vertex_features,
-                 features, camera: Camera, reference_frame: int, *, static_error: np.ndarray,
-                 max_penetration: float = 0.02,
+                 features, camera: Camera, reference_frame: int, *, fit_error: np.ndarray,
+                 static_error: np.ndarray, max_penetration: float = 0.02,
                  min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0, lost_cosine: float = 0.5,
                  max_lost_rise: float = 0.06) -> dict:
     """Add the plausibility signals to a :func:`frame_quality` record (in place, returned).
@@ -193,8 +193,9 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     ("part of the object does not match the video": a part that vanished from the features, as
     in the issue-14 dropout variant, where it rises by 0.07-0.12 against at most 0.02 in the
     other frames of the procedural rigs). ``risk`` (higher = worse, no ground truth): the
-    :func:`relative_render_error` (``static_error`` [L]: the per-frame fit error of the reference
-    pose held still, :meth:`ReferenceObjective.static_error`) plus the mean excess
+    :func:`relative_render_error` of ``fit_error`` [L] (the one :func:`frame_quality` was given)
+    and ``static_error`` [L] (the per-frame fit error of the reference pose held still,
+    :meth:`ReferenceObjective.static_error`) plus the mean excess
     interpenetration (x10): the render error alone ranks fits of the exact render objective
     poorly (Spearman 0.45 over 40 benchmark fits: they match the rendering also where the pose is
     wrong), with the interpenetration 0.72. Per frame, ``static_cosine`` is the unmoved mesh's
@@ -233,7 +234,6 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     quality["ok"] = not quality["flagged"]
     cos_loss = float(np.mean(np.maximum(fc_top - fc[others], 0.0))) if others else 0.0
     implausible = 10.0 * float(np.mean(pen[others])) if others else 0.0
-    fit_error = np.array([np.nan if rec["cosine"] is None else 1.0 - rec["cosine"] for rec in quality["frames"]])
     relative = relative_render_error(fit_error, static, reference_frame)
     quality["relative_render_error"] = relative
     quality["risk"] = float(relative + implausible)

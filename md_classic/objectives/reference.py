@@ -152,10 +152,14 @@ class ReferenceObjective:
 
     def cast_frame(self, vertices: np.ndarray, frame: int) -> FrameCast:
         """Ray-cast the rendered faces of one posed mesh [N, 3] and fix the face ids."""
-        ids = cast_face_ids(vertices, self.faces[self.render_faces], self.camera, self.backend,
-                            rays=(self.origin, self.dirs)).ravel()
+        return self._frame_cast(self._face_ids(vertices), frame)
+
+    def _face_ids(self, vertices: np.ndarray) -> np.ndarray:
+        """[h*w] rendered-face index (into ``render_faces``) of each pixel's first hit on the
+        posed mesh [N, 3], -1 on background; counted in ``n_casts``."""
         self.n_casts += 1
-        return self._frame_cast(ids, frame)
+        return cast_face_ids(vertices, self.faces[self.render_faces], self.camera, self.backend,
+                             rays=(self.origin, self.dirs)).ravel()
 
     def _frame_cast(self, ids: np.ndarray, frame: int) -> FrameCast:
         """The FrameCast of frame ``frame`` for the per-pixel rendered-face ids [h*w] (-1:
@@ -252,22 +256,11 @@ class ReferenceObjective:
 
     def static_error(self, params: np.ndarray) -> np.ndarray:
         """[L] :meth:`fit_error` of one pose held still in every frame (params [P], e.g. the
-        model's ``p_init``: the mesh left unmoved), from one ray cast: the face ids and
-        barycentrics are the same in every frame, only the features differ."""
-        V = self.model.vertices(np.asarray(params, np.float64)[None])[0]
-        ids = cast_face_ids(V, self.faces[self.render_faces], self.camera, self.backend,
-                            rays=(self.origin, self.dirs)).ravel()
-        self.n_casts += 1
-        out = np.full(self.n_frames, np.nan)
-        lam = None
-        for l in range(self.n_frames):
-            c = self._frame_cast(ids, l)
-            if not len(c.pixels):
-                break  # nothing rendered: the same in every frame
-            if lam is None:
-                lam = ray_barycentrics(self.origin, self.dirs[c.pixels], V[c.tri])
-            out[l] = float(np.mean(self._distance(lam, c.s, c.gram, c.target_sq)))
-        return out
+        model's ``p_init``: the mesh left unmoved), from one ray cast: the face ids are the same
+        in every frame, only the features differ."""
+        held = np.repeat(np.asarray(params, np.float64)[None], self.n_frames, axis=0)
+        ids = self._face_ids(self.model.vertices(held[:1])[0])
+        return self.fit_error(held, CastSet({l: self._frame_cast(ids, l) for l in range(self.n_frames)}))
 
     def fit_error(self, params: np.ndarray, casts: CastSet | None = None) -> np.ndarray:
         """[L] mean ``1 - cos`` (``"mse"``: squared error / A) over each frame's rendered

@@ -845,7 +845,7 @@ def _finalise(prob: FitProblem, res, record, refinement_terms) -> FitResult:
     static_error = ref_obj.static_error(anim.p_init)
     quality = frame_quality(prob.matches, fit_vertices, prob.camera, fit_error, prob.reference_frame)
     plausibility(quality, fit_vertices, anim.faces, prob.matches, prob.reference.vertex_features, prob.features,
-                 prob.camera, prob.reference_frame, static_error=static_error)
+                 prob.camera, prob.reference_frame, fit_error=fit_error, static_error=static_error)
     vertices = ((fit_vertices - built.offset) / built.scale).astype(np.float32)
     timings = prob.timings
     timings["finalise"] = time.perf_counter() - t
