@@ -410,6 +410,11 @@ def _recorded_in_run(out: str, job_id: str, run_id: str):
     return {c: rec.get(c) for c in COLUMNS}
 
 
+def _number(x) -> float | None:
+    """x as a float when it is a number (a report or record edited by hand may hold anything), else None."""
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else None
+
+
 def verdict(report: dict, reject_flagged: bool = True, min_quality_score: float | None = None,
             max_risk: float | None = None):
     """(status, reason or None, quality column) of a saved fit's report.
@@ -422,14 +427,13 @@ def verdict(report: dict, reject_flagged: bool = True, min_quality_score: float 
     if not q:
         return "done", None, "not checked"
     column = "ok" if q.get("ok") else "failed"
-    score = q.get("score")
+    score, risk = (_number(q.get(k)) for k in ("score", "risk"))
     if reject_flagged and not q.get("ok"):
         flagged = q.get("flagged", [])
         return "rejected", f"quality check failed: {len(flagged)} frame(s) flagged {flagged[:12]}", column
     if min_quality_score is not None and (score is None or score < min_quality_score):
         shown = "missing" if score is None else f"{score:.3f}"
         return "rejected", f"quality score {shown} below {min_quality_score}", column
-    risk = q.get("risk")
     if max_risk is not None and not (risk is not None and risk <= max_risk):  # NaN fails too
         shown = "missing" if risk is None else f"{risk:.3f}"
         return "rejected", f"quality risk {shown} above {max_risk}", column
@@ -873,5 +877,5 @@ def riskiest_jobs(rows: list[dict], n: int = 5) -> list[dict]:
     """The ``n`` rows with the highest finite ``quality_risk`` among the accepted jobs (done,
     or skipped and not rejected by today's rule), highest first: the fits to look at first."""
     kept = [r for r in rows if (r.get("status") == "done" or (r.get("status") == "skipped" and not r.get("error")))
-            and r.get("quality_risk") is not None and math.isfinite(float(r["quality_risk"]))]
-    return sorted(kept, key=lambda r: -float(r["quality_risk"]))[:n]
+            and _number(r.get("quality_risk")) is not None and math.isfinite(r["quality_risk"])]
+    return sorted(kept, key=lambda r: -r["quality_risk"])[:n]

@@ -336,3 +336,11 @@ def test_verdict_rule():
     assert batch.verdict(ok, max_risk=0.5)[:2] == ("rejected", "quality risk missing above 0.5")
     nan = {"quality": {"ok": True, "score": 0.9, "flagged": [], "risk": float("nan")}}
     assert batch.verdict(nan, max_risk=0.5)[0] == "rejected"
+    # a report edited by hand: a value that is no number counts as missing, no exception
+    odd = {"quality": {"ok": True, "score": "high", "flagged": [], "risk": [1]}}
+    assert batch.verdict(odd, min_quality_score=0.3)[:2] == ("rejected", "quality score missing below 0.3")
+    assert batch.verdict(odd, max_risk=0.5)[:2] == ("rejected", "quality risk missing above 0.5")
+    rows = [{"job_id": "a", "status": "done", "quality_risk": 0.2}, {"job_id": "b", "status": "done", "quality_risk": "x"},
+            {"job_id": "c", "status": "skipped", "error": None, "quality_risk": 0.7},
+            {"job_id": "d", "status": "rejected", "quality_risk": 0.9}]
+    assert [r["job_id"] for r in batch.riskiest_jobs(rows)] == ["c", "a"]
