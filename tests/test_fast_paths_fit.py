@@ -7,7 +7,12 @@ by what rounding does along a non-convex path, so the whole-fit test states a me
 (tests/test_lbs.py), and the same fit for the first tens of L-BFGS iterations; over the full
 300 their rounding differences grow (measured: 1e-13 after 40 iterations, 4e-6 after 150, 1e-4
 after 150 + 150 and 2e-4 after 1000 + 1000 in the correspondence loss), so the whole default
-fits agree to a looser tolerance only."""
+fits agree to a looser tolerance only.
+
+The fit runs an LBS rig's dense skinning products in float32 (``FIT_SKIN_DTYPE``); the
+comparisons of dense and sparse skinning run them in float64, where the two are the same
+algebra, and the float32 path is compared with the float64 one: per evaluation to float32
+rounding, whole fits to the bound measured below."""
 import numpy as np
 import pytest
 
@@ -30,9 +35,11 @@ def _fit(c, path, **kw):
 
 def test_dense_and_sparse_skinning_fits_agree(rig_case, monkeypatch):
     import md_classic.models.lbs as lbs_mod
+    import md_classic.pipeline.fit as fit_mod
 
     from md_classic.optim.optimize import SmoothOptions
 
+    monkeypatch.setattr(fit_mod, "FIT_SKIN_DTYPE", np.float64)
     c, path = rig_case
     short = SmoothOptions(schedule=(("huber", 40),))
     dense, dense_short = _fit(c, path), _fit(c, path, smooth_options=short)
@@ -44,6 +51,45 @@ def test_dense_and_sparse_skinning_fits_agree(rig_case, monkeypatch):
     np.testing.assert_allclose(sparse_short.vertices, dense_short.vertices, atol=1e-6)
     assert sparse.extra["correspondence_loss"] == pytest.approx(dense.extra["correspondence_loss"], rel=1e-3)
     assert sparse.loss == pytest.approx(dense.loss, rel=1e-2)
+
+
+def test_float32_skinning_agrees_with_float64(rig_case, monkeypatch):
+    """The fit's float32 skinning products against float64: the objective and its gradient at
+    the same parameters to float32 rounding; whole fits to a bound (measured on this case at
+    commit time: correspondence loss 4e-4 relative after 40 iterations and 1.2e-4 after the
+    default 300, exact loss 1.6e-3 / 3.7e-3, vertices 0.2% of the mesh diagonal; the same at
+    one and two BLAS threads). Over 50 benchmark fits the errors were 1.009 of float64's
+    (geometric mean; docs/issue14_realistic_features.md)."""
+    import md_classic.pipeline.fit as fit_mod
+    from md_classic.objectives import CorrespondenceObjective
+    from md_classic.optim.optimize import SmoothOptions
+    from md_classic.pipeline.fit import setup
+
+    c, path = rig_case
+    prob = setup(path, c.camera, c.features, model="skin", progress=False)
+    model = prob.built.model
+    assert model.skin_dtype == np.float32  # what the fit runs
+    obj = CorrespondenceObjective(model, prob.camera, prob.matches, prob.config.weights.loss_weights(True))
+    rng = np.random.default_rng(1)
+    p = np.tile(model.p_init, (c.features.shape[0], 1)) + 0.05 * rng.standard_normal(
+        (c.features.shape[0], model.p_init.shape[0]))
+    v32, g32, _ = obj.value_and_grad(p)
+    assert model.vertices(p).dtype == np.float32 and g32.dtype == np.float64
+    model.skin_dtype = np.float64
+    v64, g64, _ = obj.value_and_grad(p)
+    assert model.vertices(p).dtype == np.float64
+    assert v32 == pytest.approx(v64, rel=1e-5)
+    np.testing.assert_allclose(g32, g64, rtol=1e-3, atol=1e-4 * np.abs(g64).max())
+
+    short = SmoothOptions(schedule=(("huber", 40),))
+    f32, f32_short = _fit(c, path), _fit(c, path, smooth_options=short)
+    monkeypatch.setattr(fit_mod, "FIT_SKIN_DTYPE", np.float64)
+    f64, f64_short = _fit(c, path), _fit(c, path, smooth_options=short)
+    diag = float(np.linalg.norm(np.ptp(f64.vertices[0], axis=0)))
+    for a, b in ((f32_short, f64_short), (f32, f64)):
+        assert a.extra["correspondence_loss"] == pytest.approx(b.extra["correspondence_loss"], rel=5e-3)
+        assert a.loss == pytest.approx(b.loss, rel=2e-2)
+        assert np.abs(a.vertices - b.vertices).max() < 0.01 * diag
 
 
 def test_candidate_and_exact_matching_agree_per_evaluation(rig_case):

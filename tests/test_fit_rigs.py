@@ -78,8 +78,15 @@ def _scaled_asset(asset, k):
 
 
 @needs_cesium
-def test_cesium_in_centimetres_gives_the_same_fit(cesium_case):
-    """Fitting happens in a normalised frame: an asset in cm gives the metre result x 100."""
+def test_cesium_in_centimetres_gives_the_same_fit(cesium_case, monkeypatch):
+    """Fitting happens in a normalised frame: an asset in cm gives the metre result x 100.
+
+    With float64 skinning products: the fit's float32 ones round differently in the two units,
+    and along the non-convex path that difference grows (measured: joints 0.7% of the mesh
+    diagonal apart after these 80 iterations), which would hide a units bug of that size."""
+    import md_classic.pipeline.fit as fit_mod
+
+    monkeypatch.setattr(fit_mod, "FIT_SKIN_DTYPE", np.float64)
     asset, cam, feats, V, J = cesium_case
     from md_classic.optim.optimize import SmoothOptions
 

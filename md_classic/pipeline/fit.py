@@ -275,6 +275,13 @@ def _build_model(model, mesh, V_in, F_in, camera, normalise, max_vertices, betas
     return build.build_body_model(mesh, model, camera, normalise, betas)
 
 
+# The dtype of an LBS rig's dense skinning products during the fit (LBSModel.skin_dtype): they
+# are the largest kernels of a rig fit's evaluation, and in float32 the pair runs 2.4-2.9x
+# faster than in float64 at 3k-7k vertices (one BLAS thread). Vertex positions then carry
+# ~1e-7 relative rounding (about 1e-5 feature pixels), far below any match's error; the loss
+# and the joint transforms stay float64.
+FIT_SKIN_DTYPE = np.float32
+
 MAX_VIDEO_PER_FEATURE = 64  # largest ratio of the camera's image side to the feature map's
 
 
@@ -434,6 +441,8 @@ def load_problem(mesh, camera, features, cfg: FitConfig) -> FitProblem:
     for note in built.notes:  # e.g. "decimated from 40962 to 7841 vertices ..."
         _say(cfg, note, always=True)
     anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
+    if hasattr(anim, "skin_dtype"):  # LBS rigs: the dense skinning products in float32
+        anim.skin_dtype = FIT_SKIN_DTYPE
     normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
                      "note": "fitting frame = input * scale + offset"}
     timings["model_setup"] = time.perf_counter() - t
