@@ -301,3 +301,66 @@ def test_a_schedule_run_in_pieces_gives_the_same_fit(walk_cases):
     first = minimize_smooth(corr, B, SmoothOptions(schedule=schedule[:1]), progress=False)
     second = minimize_smooth(corr, B, SmoothOptions(schedule=schedule[1:]), progress=False, start=first.coeffs)
     np.testing.assert_array_equal(second.coeffs, whole.coeffs)
+
+
+def test_late_kept_ratio_compares_the_far_frames_with_the_near_ones():
+    from md_classic.matching.lookalike import late_kept_ratio
+
+    L, n = 16, 40
+    w = np.full((L, n), 0.5)
+    w[0] = 0.0  # the reference frame carries no match
+    assert late_kept_ratio(w, 0) == pytest.approx(1.0)
+    w[12:, 20:] = 0.0  # the last quarter keeps half its matches: a turn
+    assert late_kept_ratio(w, 0) == pytest.approx(0.5)
+    assert late_kept_ratio(w * 0.01, 0) == pytest.approx(0.5)  # kept or not, not how strongly
+    w[8:10, :30] = 0.0  # a dip in mid-clip (a part fading out and back) is not a turn
+    assert late_kept_ratio(w, 0) == pytest.approx(0.5)
+    # the reference frame in mid-clip: near = its neighbours, far = both ends of the clip
+    m = np.full((L, n), 1.0)
+    m[8] = 0.0
+    m[:2, :10] = 0.0
+    m[14:, :10] = 0.0
+    assert late_kept_ratio(m, 8) == pytest.approx(0.75)
+    assert late_kept_ratio(np.ones((7, n)), 0) == 1.0  # fewer than two frames per quarter
+    z = np.ones((L, n))
+    z[1:5] = 0.0
+    assert late_kept_ratio(z, 0) == 1.0  # nothing kept near the reference: no verdict
+
+
+@pytest.mark.parametrize("variant, turned", [("realistic", False), ("dropout", False), ("turn", True)])
+def test_a_turned_body_shows_in_the_matches_before_any_fit(variant, turned):
+    """The benchmark's humanoid wave at full size (measured 0.55-0.61 on its abrupt turn, 0.89
+    on its realistic and dropout variants, drift seeds 0-1): only the turn falls below
+    TURNED_KEPT_RATIO."""
+    from md_classic.matching.lookalike import TURNED_KEPT_RATIO, late_kept_ratio
+    from md_classic.pipeline.fit import setup
+
+    pf = load_benchmark("pose_fitting")
+    case = pf.CASES["humanoid_wave"](0.02, realism=pf.variant_realism(variant, 1.0, 0.3))
+    prob = setup(case["mesh"], case["camera"], case["features"], model=case["model"], progress=False)
+    assert prob.lookalike["applied"]
+    ratio = late_kept_ratio(prob.matches.weight, prob.reference_frame)
+    assert (ratio < TURNED_KEPT_RATIO) == turned
+    assert ratio < 0.7 if turned else ratio > 0.85
+
+
+def test_the_refit_is_not_run_where_the_object_turned(walk_cases, monkeypatch):
+    """Below TURNED_KEPT_RATIO the probe continues straight away: no re-fit stages, no render
+    objective computed, the record says so."""
+    import md_classic.matching.lookalike as lookalike_module
+
+    pf, cases = walk_cases
+    calls = _scripted_render_objective(monkeypatch, [])
+    monkeypatch.setattr(lookalike_module, "late_kept_ratio", lambda weight, reference_frame: 0.5)
+    r, _ = _fit(pf, cases["realistic"])
+    rec = r.report()["correspondence"]["lookalike"]
+    assert rec["late_kept_ratio"] == 0.5 and rec["kept"] == "tracked" and "render_objective" not in rec
+    assert calls == []
+    names = [s["stage"] for s in r.stages]
+    assert names == ["occlusion probe: matches 1/1 (huber)", "tracked fit: matches 1/2 (huber)",
+                     "tracked fit: matches 2/2 (geman_mcclure)"]
+    # above the ratio the re-fit runs as before
+    monkeypatch.setattr(lookalike_module, "late_kept_ratio", lambda weight, reference_frame: 0.9)
+    calls = _scripted_render_objective(monkeypatch, [1.0, 1.1, 0.9])
+    r, _ = _fit(pf, cases["realistic"])
+    assert len(calls) == 3 and r.report()["correspondence"]["lookalike"]["kept"] == "refit"

@@ -133,6 +133,35 @@ def track_candidates(matches: Matches, reference_frame: int, margin: float = CAN
     return replace(matches, uv=uv, alt_uv=None, alt_cos=None), share
 
 
+# Below this late_kept_ratio the clip's far frames show a side of the object the reference
+# frame does not (it turned): the look-alike re-fit is not run there (md_classic.pipeline.fit).
+# Measured over the benchmark's look-alike fits, drift seeds 0-1 (8 cases x realistic / coarse /
+# dropout / turn): 0.24-0.74 on every abrupt turn, 0.89 or more on every other fit.
+TURNED_KEPT_RATIO = 0.8
+
+
+def late_kept_ratio(weight: np.ndarray, reference_frame: int) -> float:
+    """Median share of the vertices with a kept match over the quarter of the frames furthest in
+    time from the reference frame, over the same median for the quarter nearest to it.
+
+    weight: [L, n] match weights (0: no match); the reference frame itself is left out. About
+    0.9 where the object stays as much in view as in the reference frame (features drifting by
+    30% included); well below where it turned and the camera sees surface the reference frame
+    did not (an abrupt 180-degree turn: 0.24-0.74 on the benchmark). 1.0 with fewer than two
+    frames per quarter or no kept match near the reference.
+    """
+    w = np.asarray(weight)
+    L = w.shape[0]
+    q = L // 4
+    order = [int(l) for l in np.argsort(np.abs(np.arange(L) - reference_frame), kind="stable")
+             if l != reference_frame]
+    if q < 2 or len(order) < 2 * q:
+        return 1.0
+    kept = (w > 0).mean(axis=1)
+    near, far = float(np.median(kept[order[:q]])), float(np.median(kept[order[-q:]]))
+    return far / near if near > 0 else 1.0
+
+
 def drop_hidden(matches: Matches, vertices: np.ndarray, faces: np.ndarray, camera: Camera,
                 backend: str = "open3d", rows: np.ndarray | None = None) -> tuple[Matches, float]:
     """The matches without those of vertices the posed mesh does not show.

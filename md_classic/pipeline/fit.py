@@ -743,9 +743,12 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
     pose, not the look-alikes, was wrong: an abrupt turn, fast parts at coarse resolution), the
     re-fit is discarded and the probe continues on all the tracked matches; where the re-fit
     renders REFIT_GIVE_UP_RATIO times worse than the probe after its first stage, it is
-    discarded there (:func:`_checked_refit`). Returns the OptimizeResult;
-    ``prob.lookalike`` records dropped_share, the render objectives (probe, refit_first_stage,
-    refit unless given up) and which fit was kept.
+    discarded there (:func:`_checked_refit`). Where the clip's far frames keep fewer than
+    TURNED_KEPT_RATIO of the near frames' matches (:func:`~md_classic.matching.lookalike.late_kept_ratio`:
+    the object turned), the re-fit is not run and the probe continues straight away. Returns
+    the OptimizeResult; ``prob.lookalike`` records late_kept_ratio, dropped_share, the render
+    objectives (probe, refit_first_stage, refit; those that were computed) and which fit was
+    kept.
 
     Measured (MPJPE or PVE / static, full size; docs/issue14_realistic_features.md): the re-fit
     alone turned the coarse tube from 0.30 into 0.68 and the turning quadruped from 0.42 into
@@ -753,12 +756,27 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
     keep the re-fit. The check costs three evaluations of the render objective; the fallback a
     whole fit, only where it is taken.
     """
+    from ..matching.lookalike import TURNED_KEPT_RATIO, late_kept_ratio
+
     cfg, record = prob.config, prob.lookalike
     progress = cfg.output.progress
+    record["late_kept_ratio"] = late_kept_ratio(obj_matches.weight, prob.reference_frame)
     probe, refit_obj, record["dropped_share"] = _occlusion_probe(
         prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis, rows, smooth_options)
     if probe.interrupted or probe.message == "time limit reached":
         return probe  # its best point is the best result so far
+    if record["late_kept_ratio"] < TURNED_KEPT_RATIO:
+        # The far frames show surface the reference frame does not (the object turned): the
+        # check below would discard the re-fit, or keep one that renders little better (over
+        # the benchmark's 14 turned look-alike fits, drift seeds 0-1, the probe continued
+        # without it gave errors 1.004x the default's, geometric mean, 0.93-1.10x each), and
+        # the re-fit is a whole second fit.
+        _say(cfg, f"the late frames keep {record['late_kept_ratio']:.2f} of the early frames' matches "
+                  "(the object turns?): continuing the probe without a re-fit")
+        cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
+                               progress=progress, start=probe.coeffs)
+        record["kept"] = "tracked"
+        return _chained(cont, [("occlusion probe: ", probe, False)], "tracked fit: ")
     try:
         record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params)}
     except KeyboardInterrupt:  # between two fits: keep the probe's result
