@@ -9,7 +9,7 @@ by what rounding does along a non-convex path, so the whole-fit test states a me
 after 150 + 150 and 2e-4 after 1000 + 1000 in the correspondence loss), so the whole default
 fits agree to a looser tolerance only.
 
-The fit runs an LBS rig's dense skinning products in float32 (``FIT_SKIN_DTYPE``); the
+The fit runs an LBS rig's dense skinning products in float32 (``FIT_POSING_DTYPE``); the
 comparisons of dense and sparse skinning run them in float64, where the two are the same
 algebra, and the float32 path is compared with the float64 one: per evaluation to float32
 rounding, whole fits to the bound measured below."""
@@ -39,7 +39,7 @@ def test_dense_and_sparse_skinning_fits_agree(rig_case, monkeypatch):
 
     from md_classic.optim.optimize import SmoothOptions
 
-    monkeypatch.setattr(fit_mod, "FIT_SKIN_DTYPE", np.float64)
+    monkeypatch.setattr(fit_mod, "FIT_POSING_DTYPE", np.float64)
     c, path = rig_case
     short = SmoothOptions(schedule=(("huber", 40),))
     dense, dense_short = _fit(c, path), _fit(c, path, smooth_options=short)
@@ -83,7 +83,7 @@ def test_float32_skinning_agrees_with_float64(rig_case, monkeypatch):
 
     short = SmoothOptions(schedule=(("huber", 40),))
     f32, f32_short = _fit(c, path), _fit(c, path, smooth_options=short)
-    monkeypatch.setattr(fit_mod, "FIT_SKIN_DTYPE", np.float64)
+    monkeypatch.setattr(fit_mod, "FIT_POSING_DTYPE", np.float64)
     f64, f64_short = _fit(c, path), _fit(c, path, smooth_options=short)
     diag = float(np.linalg.norm(np.ptp(f64.vertices[0], axis=0)))
     for a, b in ((f32_short, f64_short), (f32, f64)):

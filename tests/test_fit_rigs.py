@@ -86,7 +86,7 @@ def test_cesium_in_centimetres_gives_the_same_fit(cesium_case, monkeypatch):
     diagonal apart after these 80 iterations), which would hide a units bug of that size."""
     import md_classic.pipeline.fit as fit_mod
 
-    monkeypatch.setattr(fit_mod, "FIT_SKIN_DTYPE", np.float64)
+    monkeypatch.setattr(fit_mod, "FIT_POSING_DTYPE", np.float64)
     asset, cam, feats, V, J = cesium_case
     from md_classic.optim.optimize import SmoothOptions
 

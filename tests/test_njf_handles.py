@@ -112,7 +112,49 @@ def test_fused_posing_equals_the_composition_it_replaces(models):
     P = h.p_init + 0.3 * rng.standard_normal((4, h.n_params))
     g = rng.standard_normal((4, len(h.rest_vertices), 3))
     fused, composed = h.vertices(P), JacobianFieldModel.vertices(h, P)
-    assert fused.flags.c_contiguous and fused.shape == composed.shape
+    # [N, L, 3] in memory (the LBS output's layout, read by the objective's helpers as it is)
+    assert fused.transpose(1, 0, 2).flags.c_contiguous and fused.shape == composed.shape
     assert np.abs(fused - composed).max() < 1e-12 * np.abs(composed).max()
     g_fused, g_composed = h.vertices_vjp(P, g), JacobianFieldModel.vertices_vjp(h, P, g)
     assert np.abs(g_fused - g_composed).max() < 1e-12 * np.abs(g_composed).max()
+
+
+def test_float32_posing_agrees_with_float64(models):
+    """The fit poses the handle model in float32 (``posing_dtype``, set by the fit:
+    FIT_POSING_DTYPE): vertices and VJP agree with float64 to float32 rounding, and the VJP
+    comes back float64. Whole fits: over 30 benchmark NJF fits (creature, tube, bunny x 5
+    variants x drift seeds 0-1) the errors were 0.999x float64's (geometric mean)."""
+    _, h = models
+    rng = np.random.default_rng(6)
+    P = h.p_init + 0.3 * rng.standard_normal((4, h.n_params))
+    g = rng.standard_normal((4, len(h.rest_vertices), 3))
+    v64, g64 = h.vertices(P), h.vertices_vjp(P, g)
+    try:
+        h.posing_dtype = np.float32
+        v32, g32 = h.vertices(P), h.vertices_vjp(P, g)
+    finally:
+        h.posing_dtype = np.float64
+    assert v32.dtype == np.float32 and g32.dtype == np.float64
+    assert np.abs(v32 - v64).max() < 1e-5 * np.abs(v64).max()
+    assert np.abs(g32 - g64).max() < 1e-4 * np.abs(g64).max()
+    np.testing.assert_array_equal(h.vertices(P), v64)  # switched back: the float64 numbers again
+
+
+def test_the_fit_poses_handle_fields_in_float32(monkeypatch):
+    import md_classic.models.njf_handles as nh
+    from md_classic.datasets.synthetic import make_case
+    from md_classic.optim.optimize import SmoothOptions
+    from md_classic.pipeline.fit import FIT_POSING_DTYPE, fit
+
+    seen = []
+    orig = nh.HandleNJFModel.vertices_vjp
+
+    def spy(self, params, g):
+        seen.append(self.posing_dtype)
+        return orig(self, params, g)
+
+    monkeypatch.setattr(nh.HandleNJFModel, "vertices_vjp", spy)
+    c = make_case(n_frames=4, feature_size=(24, 32), n_channels=8, supersample=2)
+    fit((c.vertices, c.faces), c.camera, c.features, progress=False,
+        smooth_options=SmoothOptions(schedule=(("huber", 3),)))
+    assert seen and all(d == FIT_POSING_DTYPE == np.float32 for d in seen)

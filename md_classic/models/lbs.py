@@ -584,7 +584,7 @@ class LBSModel(AnimationModel):
     def skin_dtype(self) -> np.dtype:
         """The dtype of the dense skinning products (:meth:`vertices` and its VJP without blend
         shapes): float64 by default; the fit sets float32 on its model (its hot path:
-        ``md_classic.pipeline.fit.FIT_SKIN_DTYPE``). The joint transforms (forward kinematics,
+        ``md_classic.pipeline.fit.FIT_POSING_DTYPE``). The joint transforms (forward kinematics,
         export) are float64 either way. Setting it rebuilds the cached skinning matrix."""
         return self._skin_dtype
 

@@ -118,12 +118,26 @@ class HandleNJFModel(JacobianFieldModel):
         Z -= Z.mean(axis=0)
         self.Z = np.ascontiguousarray(Z)
         # [Z | rest | 1] [N, 3n + 4]: posing and its VJP are one product each (vertices())
-        self._Z_ext = np.concatenate([self.Z, self.rest_vertices, np.ones((len(Z), 1))], axis=1)
-        self._Z_ext_T = np.ascontiguousarray(self._Z_ext.T)
+        self._Z_ext64 = np.concatenate([self.Z, self.rest_vertices, np.ones((len(Z), 1))], axis=1)
+        self.posing_dtype = np.float64
         self._deformed = LastCall(self.deformed)  # the base class's composed path (tests, benchmarks)
         self._deformed_vjp = self.deformed_vjp
         self._posing_last = LastCall(self._posing)  # vertices_vjp reuses vertices' A, D, R
         self._init_layout(n)
+
+    @property
+    def posing_dtype(self) -> np.dtype:
+        """The dtype of the two posing products (:meth:`vertices`, :meth:`vertices_vjp`):
+        float64 by default; the fit sets float32 (its hot path:
+        ``md_classic.pipeline.fit.FIT_POSING_DTYPE``). The per-frame 3x3 algebra and the
+        returned gradient stay float64."""
+        return self._posing_dtype
+
+    @posing_dtype.setter
+    def posing_dtype(self, dtype) -> None:
+        self._posing_dtype = np.dtype(dtype)
+        self._Z_ext = self._Z_ext64.astype(self._posing_dtype)
+        self._Z_ext_T = np.ascontiguousarray(self._Z_ext.T)
 
     def _deviation_matrix(self, H: np.ndarray) -> np.ndarray:
         """H [L, n, 3, 3] -> D [3n, 3L] with D[3b + d, 3l + k] = H[l, b, k, d] - I[k, d]."""
@@ -170,7 +184,9 @@ class HandleNJFModel(JacobianFieldModel):
         (benchmarks/posing.py)."""
         A = self._posing_last(params)[0]
         L, N = A.shape[1] // 3, self._Z_ext.shape[0]
-        return np.ascontiguousarray((self._Z_ext @ A).reshape(N, L, 3).transpose(1, 0, 2))
+        # [N, L, 3] in memory, returned as the [L, N, 3] view (the objective's gather, depth and
+        # scatter helpers read either layout without a copy, as for LBS)
+        return (self._Z_ext @ A.astype(self._Z_ext.dtype, copy=False)).reshape(N, L, 3).transpose(1, 0, 2)
 
     def vertices_vjp(self, params: np.ndarray, g_vertices: np.ndarray) -> np.ndarray:
         """(params [L, P], dLoss/dvertices [L, N, 3]) -> dLoss/dparams [L, P].
@@ -178,9 +194,10 @@ class HandleNJFModel(JacobianFieldModel):
         One product [Z | rest | 1]^T g gives per frame Z^T g_l [3n, 3], rest^T g_l [3, 3] and
         sum_n g_n [3]; everything else is per-frame 3x3 algebra."""
         _, D, R, rot, center = self._posing_last(params)
-        g = np.asarray(g_vertices, dtype=np.float64)
+        g = np.asarray(g_vertices)
         L, N, n = g.shape[0], g.shape[1], self.n_handles
-        G = (self._Z_ext_T @ np.ascontiguousarray(g.transpose(1, 0, 2)).reshape(N, 3 * L)).reshape(-1, L, 3)
+        gt = np.ascontiguousarray(g.transpose(1, 0, 2), dtype=self._Z_ext_T.dtype).reshape(N, 3 * L)
+        G = (self._Z_ext_T @ gt).astype(np.float64, copy=False).reshape(-1, L, 3)
         ZG = G[:3 * n].transpose(1, 0, 2)  # [L, 3n, 3] Z^T g_l
         restG = G[3 * n:3 * n + 3].transpose(1, 0, 2)  # [L, 3, 3] rest^T g_l
         g_sum = G[3 * n + 3]  # [L, 3]

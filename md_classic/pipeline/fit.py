@@ -275,12 +275,13 @@ def _build_model(model, mesh, V_in, F_in, camera, normalise, max_vertices, betas
     return build.build_body_model(mesh, model, camera, normalise, betas)
 
 
-# The dtype of an LBS rig's dense skinning products during the fit (LBSModel.skin_dtype): they
-# are the largest kernels of a rig fit's evaluation, and in float32 the pair runs 2.4-2.9x
-# faster than in float64 at 3k-7k vertices (one BLAS thread). Vertex positions then carry
-# ~1e-7 relative rounding (about 1e-5 feature pixels), far below any match's error; the loss
-# and the joint transforms stay float64.
-FIT_SKIN_DTYPE = np.float32
+# The dtype of the posing products during the fit: an LBS rig's dense skinning products
+# (LBSModel.skin_dtype) and the handle-NJF model's [Z | rest | 1] products
+# (HandleNJFModel.posing_dtype). They are the largest kernels of an evaluation, and in float32
+# the pair runs 2.4-2.9x faster than in float64 at 3k-7k vertices (one BLAS thread). Vertex
+# positions then carry ~1e-7 relative rounding (about 1e-5 feature pixels), far below any
+# match's error; the loss, the joint transforms and the gradients' 3x3 algebra stay float64.
+FIT_POSING_DTYPE = np.float32
 
 MAX_VIDEO_PER_FEATURE = 64  # largest ratio of the camera's image side to the feature map's
 
@@ -442,7 +443,7 @@ def load_problem(mesh, camera, features, cfg: FitConfig) -> FitProblem:
         _say(cfg, note, always=True)
     anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
     if hasattr(anim, "skin_dtype"):  # LBS rigs: the dense skinning products in float32
-        anim.skin_dtype = FIT_SKIN_DTYPE
+        anim.skin_dtype = FIT_POSING_DTYPE
     normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
                      "note": "fitting frame = input * scale + offset"}
     timings["model_setup"] = time.perf_counter() - t
@@ -619,6 +620,7 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         from ..models.njf_handles import HandleNJFModel
 
         fit_model = HandleNJFModel(anim, cc.njf_handles)
+        fit_model.posing_dtype = FIT_POSING_DTYPE
         n_handles = fit_model.n_handles
         timings["handles"] = time.perf_counter() - t
         t = time.perf_counter()
