@@ -68,14 +68,14 @@ def test_float32_skinning_agrees_with_float64(rig_case, monkeypatch):
     c, path = rig_case
     prob = setup(path, c.camera, c.features, model="skin", progress=False)
     model = prob.built.model
-    assert model.skin_dtype == np.float32  # what the fit runs
+    assert model.posing_dtype == np.float32  # what the fit runs
     obj = CorrespondenceObjective(model, prob.camera, prob.matches, prob.config.weights.loss_weights(True))
     rng = np.random.default_rng(1)
     p = np.tile(model.p_init, (c.features.shape[0], 1)) + 0.05 * rng.standard_normal(
         (c.features.shape[0], model.p_init.shape[0]))
     v32, g32, _ = obj.value_and_grad(p)
     assert model.vertices(p).dtype == np.float32 and g32.dtype == np.float64
-    model.skin_dtype = np.float64
+    model.posing_dtype = np.float64
     v64, g64, _ = obj.value_and_grad(p)
     assert model.vertices(p).dtype == np.float64
     assert v32 == pytest.approx(v64, rel=1e-5)

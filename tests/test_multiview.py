@@ -42,7 +42,7 @@ def test_view_terms_add_and_their_gradient_is_exact(two_views):
     a, b, d = two_views
     prob = setup_problem(d / "rig.glb", a.camera, a.features, model="skin", backend="embreex")
     m = prob.built.model
-    m.skin_dtype = np.float64  # a gradient check (the fit's float32 products: tests/test_fast_paths_fit.py)
+    m.posing_dtype = np.float64  # a gradient check (the fit's float32 products: tests/test_fast_paths_fit.py)
     first = match_vertices(m.rest_vertices, prob.reference.visible_vertices, prob.camera,
                            UnitFrames(a.features), 0)
     view = setup_view(prob, b.camera, b.features)

@@ -27,6 +27,10 @@ class AnimationModel:
     p_init: np.ndarray
     groups: list[ParamGroup]
     jacobian_group: str | None = None  # group regularised towards identity (NJF)
+    # dtype of the model's dense posing products where it has them (LBS skinning, handle-NJF
+    # fields; float64 by default, the fit sets float32: pipeline.fit.FIT_POSING_DTYPE); models
+    # without such a product ignore it
+    posing_dtype: np.dtype = np.dtype(np.float64)
 
     @property
     def n_params(self) -> int:

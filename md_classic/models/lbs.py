@@ -402,7 +402,7 @@ class LBSModel(AnimationModel):
                  scale: float = 1.0, offset=(0.0, 0.0, 0.0), joint_names=None, root_parent=None):
         self._forward_last = LastCall(self._forward_uncached)
         self._skin_cache = None  # (S, S^T) of skinning_matrix, built on first use
-        self._skin_dtype = np.dtype(np.float64)  # the fit sets float32 (skin_dtype)
+        self._posing_dtype = np.dtype(np.float64)  # the fit sets float32 (posing_dtype)
         V = np.asarray(rest_vertices, dtype=np.float64)
         F = np.asarray(faces)
         if V.ndim != 2 or V.shape[1] != 3 or not np.all(np.isfinite(V)):
@@ -568,7 +568,7 @@ class LBSModel(AnimationModel):
         """scale * skin(G) + offset + 0.1 tr as one product with S_ext = [S | 1] [N, 4J + 1]:
         the scale is folded into the transforms and the per-frame shift into the last row, so
         no further passes over the [L, N, 3] result are needed. -> [L, N, 3] (a view, of
-        ``skin_dtype``)."""
+        ``posing_dtype``)."""
         L, J = G.shape[:2]
         flat = np.empty((4 * J + 1, 3 * L), dtype=S_ext.dtype)
         flat[:4 * J] = (self.scale * G).transpose(1, 3, 0, 2).reshape(4 * J, 3 * L)
@@ -581,27 +581,27 @@ class LBSModel(AnimationModel):
         return self.posedirs is not None
 
     @property
-    def skin_dtype(self) -> np.dtype:
+    def posing_dtype(self) -> np.dtype:
         """The dtype of the dense skinning products (:meth:`vertices` and its VJP without blend
         shapes): float64 by default; the fit sets float32 on its model (its hot path:
         ``md_classic.pipeline.fit.FIT_POSING_DTYPE``). The joint transforms (forward kinematics,
         export) are float64 either way. Setting it rebuilds the cached skinning matrix."""
-        return self._skin_dtype
+        return self._posing_dtype
 
-    @skin_dtype.setter
-    def skin_dtype(self, dtype) -> None:
-        self._skin_dtype = np.dtype(dtype)
+    @posing_dtype.setter
+    def posing_dtype(self, dtype) -> None:
+        self._posing_dtype = np.dtype(dtype)
         self._skin_cache = None
 
     def _skin_matrix(self):
         """(S [N, 4J], S^T) of the fixed bind vertices (:func:`skinning_matrix`), built once;
-        dense arrays of ``skin_dtype`` up to DENSE_SKIN_ENTRIES entries (a dense product runs
+        dense arrays of ``posing_dtype`` up to DENSE_SKIN_ENTRIES entries (a dense product runs
         ~5x faster than the sparse one at SMPL's size, benchmarks/speed.py), sparse (float64)
         beyond."""
         if self._skin_cache is None:
             S = skinning_matrix(self.bind_vertices, self.weights)
             if S.shape[0] * S.shape[1] <= DENSE_SKIN_ENTRIES:  # plus the affine column
-                S = np.concatenate([S.toarray(), np.ones((S.shape[0], 1))], axis=1).astype(self._skin_dtype)
+                S = np.concatenate([S.toarray(), np.ones((S.shape[0], 1))], axis=1).astype(self._posing_dtype)
                 self._skin_cache = (S, np.ascontiguousarray(S.T))
             else:
                 self._skin_cache = (S, S.T.tocsr())
@@ -618,7 +618,7 @@ class LBSModel(AnimationModel):
         S_T = None if self._vertex_grad_needed else self._skin_matrix()[1]
         if isinstance(S_T, np.ndarray):  # dense [S | 1]^T: transforms and shift in one product
             L, N = g.shape[:2]
-            # in skin_dtype; the [4J + 1, 3L] result (small) back in float64 for the chain
+            # in posing_dtype; the [4J + 1, 3L] result (small) back in float64 for the chain
             flat = (S_T @ g.transpose(1, 0, 2).reshape(N, 3 * L).astype(S_T.dtype, copy=False)).astype(np.float64)
             g_v = None
             g_G = self.scale * flat[:-1].reshape(-1, 4, L, 3).transpose(2, 0, 3, 1)

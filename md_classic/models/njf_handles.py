@@ -119,7 +119,7 @@ class HandleNJFModel(JacobianFieldModel):
         self.Z = np.ascontiguousarray(Z)
         # [Z | rest | 1] [N, 3n + 4]: posing and its VJP are one product each (vertices())
         self._Z_ext64 = np.concatenate([self.Z, self.rest_vertices, np.ones((len(Z), 1))], axis=1)
-        self.posing_dtype = np.float64
+        self.posing_dtype = njf.posing_dtype  # as the model it spans (the fit's: float32)
         self._deformed = LastCall(self.deformed)  # the base class's composed path (tests, benchmarks)
         self._deformed_vjp = self.deformed_vjp
         self._posing_last = LastCall(self._posing)  # vertices_vjp reuses vertices' A, D, R
@@ -128,7 +128,7 @@ class HandleNJFModel(JacobianFieldModel):
     @property
     def posing_dtype(self) -> np.dtype:
         """The dtype of the two posing products (:meth:`vertices`, :meth:`vertices_vjp`):
-        float64 by default; the fit sets float32 (its hot path:
+        the spanned NJF model's when built (float64 unless the fit set float32 on it:
         ``md_classic.pipeline.fit.FIT_POSING_DTYPE``). The per-frame 3x3 algebra and the
         returned gradient stay float64."""
         return self._posing_dtype

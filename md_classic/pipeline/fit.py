@@ -275,9 +275,8 @@ def _build_model(model, mesh, V_in, F_in, camera, normalise, max_vertices, betas
     return build.build_body_model(mesh, model, camera, normalise, betas)
 
 
-# The dtype of the posing products during the fit: an LBS rig's dense skinning products
-# (LBSModel.skin_dtype) and the handle-NJF model's [Z | rest | 1] products
-# (HandleNJFModel.posing_dtype). They are the largest kernels of an evaluation, and in float32
+# The dtype of the posing products during the fit (AnimationModel.posing_dtype): an LBS rig's
+# dense skinning products and the handle-NJF model's [Z | rest | 1] products. They are the largest kernels of an evaluation, and in float32
 # the pair runs 2.4-2.9x faster than in float64 at 3k-7k vertices (one BLAS thread). Vertex
 # positions then carry ~1e-7 relative rounding (about 1e-5 feature pixels), far below any
 # match's error; the loss, the joint transforms and the gradients' 3x3 algebra stay float64.
@@ -442,8 +441,7 @@ def load_problem(mesh, camera, features, cfg: FitConfig) -> FitProblem:
     for note in built.notes:  # e.g. "decimated from 40962 to 7841 vertices ..."
         _say(cfg, note, always=True)
     anim, scale, offset, cam_video = built.model, built.scale, built.offset, built.camera
-    if hasattr(anim, "skin_dtype"):  # LBS rigs: the dense skinning products in float32
-        anim.skin_dtype = FIT_POSING_DTYPE
+    anim.posing_dtype = FIT_POSING_DTYPE  # the handle-NJF model built on it inherits it
     normalization = {"scale": float(scale), "offset": np.asarray(offset).tolist(),
                      "note": "fitting frame = input * scale + offset"}
     timings["model_setup"] = time.perf_counter() - t
@@ -620,7 +618,6 @@ def _run_correspondence(prob: FitProblem, basis, deadline):
         from ..models.njf_handles import HandleNJFModel
 
         fit_model = HandleNJFModel(anim, cc.njf_handles)
-        fit_model.posing_dtype = FIT_POSING_DTYPE
         n_handles = fit_model.n_handles
         timings["handles"] = time.perf_counter() - t
         t = time.perf_counter()
@@ -767,6 +764,16 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         prob, corr, fit_model, obj_model, obj_matches, view_pairs, corr_weights, basis, rows, smooth_options)
     if probe.interrupted or probe.message == "time limit reached":
         return probe  # its best point is the best result so far
+
+    def continue_probe(discarded):
+        """The probe continued on all the tracked matches (the whole schedule from its point);
+        discarded: the _chained entries of the fits run in between and dropped."""
+        cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
+                               progress=progress, start=probe.coeffs)
+        record["kept"] = "tracked"
+        # cont's objective is the probe's: its evaluation count includes the probe's already
+        return _chained(cont, [("occlusion probe: ", probe, False)] + discarded, "tracked fit: ")
+
     if record["late_kept_ratio"] < TURNED_KEPT_RATIO:
         # The far frames show surface the reference frame does not (the object turned): the
         # check below would discard the re-fit, or keep one that renders little better (over
@@ -775,10 +782,7 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         # the re-fit is a whole second fit.
         _say(cfg, f"the late frames keep {record['late_kept_ratio']:.2f} of the early frames' matches "
                   "(the object turns?): continuing the probe without a re-fit")
-        cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
-                               progress=progress, start=probe.coeffs)
-        record["kept"] = "tracked"
-        return _chained(cont, [("occlusion probe: ", probe, False)], "tracked fit: ")
+        return continue_probe([])
     try:
         record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params)}
     except KeyboardInterrupt:  # between two fits: keep the probe's result
@@ -789,12 +793,7 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
     if verdict != "kept":
         _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe"
                   + (" already after its first stage" if verdict == "given up" else "") + ": continuing the probe")
-        cont = minimize_smooth(corr, basis, replace(smooth_options, time_limit=_remaining(deadline)),
-                               progress=progress, start=probe.coeffs)
-        record["kept"] = "tracked"
-        # cont's objective is the probe's: its evaluation count includes the probe's already
-        return _chained(cont, [("occlusion probe: ", probe, False), ("re-fit (discarded): ", refit, True)],
-                        "tracked fit: ")
+        return continue_probe([("re-fit (discarded): ", refit, True)])
     return _chained(refit, [("occlusion probe: ", probe, True)], "")
 
 
