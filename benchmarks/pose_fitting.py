@@ -43,15 +43,27 @@ def _camera_at(center, dist, size, elev=10.0, azim=30.0):
     return Camera(c0.K, c0.R, c0.t - c0.R @ np.asarray(center), c0.image_size)
 
 
-def _video(V, faces, rest, cam, fs, channels, noise, seed=0, realism=None, sym_rest=None, labels=None):
+def _video(V, faces, rest, cam, fs, channels, noise, seed=0, realism=None, sym_rest=None, labels=None,
+           dropout_visible=None):
     """The case's feature video; with ``realism`` (:class:`md_classic.datasets.synthetic.Realism`) mirror
-    sharing across ``sym_rest``'s (default ``rest``'s) symmetry plane, drift and dropout."""
+    sharing across ``sym_rest``'s (default ``rest``'s) symmetry plane, drift and dropout (of a part
+    among ``dropout_visible``'s vertices where given: a second view's video fades the first's part)."""
     bg = background_field(fs, channels, seed=seed + 1)
     base = feature_field(rest, channels, seed=seed)
     if realism is None or realism.unique or not (realism.share or realism.drift or realism.dropout):
         return render_feature_video(V, faces, base, cam, fs, supersample=8, noise=noise, background=bg, seed=seed)
     return realistic_video(V, faces, base, rest, cam, fs, realism, bg, noise=noise, seed=seed, labels=labels,
-                           symmetry_vertices=sym_rest)
+                           symmetry_vertices=sym_rest, dropout_visible=dropout_visible)
+
+
+def _seen_first(realism, frames, faces, cam, fs):
+    """[N] bool, the vertices the first camera sees in frame 0 where ``realism`` drops a part out
+    (a second view fades the same part), else None."""
+    if realism is None or not realism.dropout:
+        return None
+    from md_classic.datasets.synthetic import first_frame_visible
+
+    return first_frame_visible(frames, faces, cam, fs)
 
 
 def _v2f(realism):
@@ -101,15 +113,17 @@ def case_cesium_walk(noise, fs=(88, 160), channels=64, L=16, view2=False, realis
     centre = (V[0].min(0) + V[0].max(0)) / 2
     v2f = _v2f(realism)
     cam = _camera_at(centre, 2.6, (fs[0] * v2f, fs[1] * v2f))
+    labels = limb_labels(asset.parents, asset.skin_joints, asset.skin_weights)
     # mirror vertices from the stored (symmetric) rest pose, not the clip's first frame
     case = {"mesh": posed_at(asset, 0, times[0]), "model": "skin", "camera": cam,
             "features": _video(V, model.faces, V[0], cam, fs, channels, noise, realism=realism,
-                               sym_rest=asset.rest_vertices(),
-                               labels=limb_labels(asset.parents, asset.skin_joints, asset.skin_weights)),
+                               sym_rest=asset.rest_vertices(), labels=labels),
             "gt_vertices": V, "gt_joints": J, "faces": model.faces, "mesh_file": (str(path), float(times[0]))}
     if view2:
-        cam2 = _camera_at(centre, 2.6, (fs[0] * 8, fs[1] * 8), azim=30.0 + SECOND_VIEW_AZIMUTH)
-        case["views"] = [(cam2, _video(V, model.faces, V[0], cam2, fs, channels, noise))]
+        cam2 = _camera_at(centre, 2.6, (fs[0] * v2f, fs[1] * v2f), azim=30.0 + SECOND_VIEW_AZIMUTH)
+        case["views"] = [(cam2, _video(V, model.faces, V[0], cam2, fs, channels, noise, realism=realism,
+                                       sym_rest=asset.rest_vertices(), labels=labels,
+                                       dropout_visible=_seen_first(realism, V, model.faces, cam, fs)))]
     return case
 
 
@@ -125,7 +139,8 @@ def case_rig(kind, motion):
         if view2:  # the same motion and features from a camera further around
             az = {"humanoid": 30.0, "quadruped": 55.0}[kind] + SECOND_VIEW_AZIMUTH
             c2 = make_rig_case(kind, motion, n_frames=L, feature_size=fs, n_channels=channels, noise=noise,
-                               azimuth_deg=az)
+                               azimuth_deg=az, realism=realism,
+                               dropout_visible=_seen_first(realism, c.gt_vertices, c.model.faces, c.camera, fs))
             views = [(c2.camera, c2.features)]
         import tempfile
 
@@ -183,8 +198,9 @@ def case_tube_bend(noise, fs=(88, 160), channels=64, L=16, view2=False, realism=
             "features": _video(frames, F, V0, cam, fs, channels, noise, realism=realism),
             "gt_vertices": frames, "gt_joints": None, "faces": F}
     if view2:
-        cam2 = _camera_at(centre, 4.0, (fs[0] * 8, fs[1] * 8), azim=30.0 + SECOND_VIEW_AZIMUTH)
-        case["views"] = [(cam2, _video(frames, F, V0, cam2, fs, channels, noise))]
+        cam2 = _camera_at(centre, 4.0, (fs[0] * v2f, fs[1] * v2f), azim=30.0 + SECOND_VIEW_AZIMUTH)
+        case["views"] = [(cam2, _video(frames, F, V0, cam2, fs, channels, noise, realism=realism,
+                                       dropout_visible=_seen_first(realism, frames, F, cam, fs)))]
     return case
 
 
@@ -386,7 +402,8 @@ def build_case(name: str, noise: float, variant: str = "unique", *, share: float
 
 REALISM_ROWS = (("md_before", "default, --lookalike off"), ("md_default", "default"),
                 ("md_ambiguity", "ambiguity candidates (opt-in)"),
-                ("md_reference", "reference objective"), ("torch_published", "published (torch)"))
+                ("md_reference", "reference objective"), ("torch_published", "published (torch)"),
+                ("md_two_views", "default, two views"))
 
 
 def realism_table(results) -> str:
@@ -611,7 +628,9 @@ def main(argv=None):
                     help="also run the default fit with this channel compression of the matching (row md_match_pca)")
     ap.add_argument("--views", action="store_true",
                     help="also fit with a second camera 90 degrees further around (row md_two_views; "
-                         "CesiumMan, the rigs and the tube)")
+                         "CesiumMan, the rigs and the tube); its video has the same --variants (the same "
+                         "sharing and drift, the same part dropped out, the same turn); with --variants the "
+                         "docs page is docs/realistic_features_two_views.{json,md}")
     ap.add_argument("--perfect-tracks", action="store_true",
                     help="also fit the default objective to perfect 2-D tracks (true projections of every vertex "
                          "the camera sees; row md_perfect_tracks): what any single-view matching can reach")
@@ -665,7 +684,7 @@ def main(argv=None):
     docs_out = None
     if args.out is None and realism_mode:
         docs_out = Path(__file__).resolve().parents[1] / "docs" / (
-            "realistic_features_quick" if args.quick else "realistic_features")
+            "realistic_features" + ("_two_views" if args.views else "") + ("_quick" if args.quick else ""))
         args.out = str(docs_out) + ".json"
     if args.out is None:
         args.out = str(Path(__file__).parent / "results" / ("pose_fitting_quick.json" if args.quick else "pose_fitting.json"))

@@ -209,3 +209,30 @@ def test_realistic_case_and_coarse_video_size():
     turned = make_case(**kw, realism=Realism(turn=True))
     np.testing.assert_array_equal(turned.gt_frames[0], unique.gt_frames[0])
     assert not np.allclose(turned.gt_frames[-1], unique.gt_frames[-1])
+
+
+def test_a_second_view_can_fade_the_first_views_part():
+    """``dropout_visible``: the part is chosen among the given vertices instead of those this
+    camera sees, so a second view of the clip loses the first view's part. Passing this camera's
+    own first-frame visibility changes nothing; passing another camera's changes the part."""
+    from md_classic.datasets.synthetic_rigs import look_at_camera
+
+    V, F = make_creature_mesh(16, 24)
+    n, off, _ = symmetry_plane(V)
+    c = V.mean(0)
+    d = 4.0 * np.linalg.norm(np.ptp(V, 0))
+    cam_a = look_at_camera(c - d * n, c, (44, 80))  # from the side opposite the furthest part
+    cam_b = look_at_camera(c + d * n, c, (44, 80))  # from the furthest part's side
+    frames = np.repeat(V[None], 10, axis=0)
+    seen_a, seen_b = (first_frame_visible(frames, F, cam, (22, 40)) for cam in (cam_a, cam_b))
+    assert not np.array_equal(seen_a, seen_b)
+    base, bg = feature_field(V, 8, seed=1), background_field((22, 40), 8, seed=2)
+    kw = dict(noise=0.0, supersample=2)
+    r = Realism(share=1.0, dropout=True)
+    own = realistic_video(frames, F, base, V, cam_b, (22, 40), r, bg, **kw)
+    np.testing.assert_array_equal(
+        realistic_video(frames, F, base, V, cam_b, (22, 40), r, bg, dropout_visible=seen_b, **kw), own)
+    part_a, part_b = (lateral_part(V, n, off, visible=s) for s in (seen_a, seen_b))
+    assert len(np.intersect1d(part_a, part_b)) < len(part_a)  # the two cameras' own parts differ
+    other = realistic_video(frames, F, base, V, cam_b, (22, 40), r, bg, dropout_visible=seen_a, **kw)
+    assert np.abs(other - own).max() > 1e-3

@@ -470,7 +470,8 @@ def realistic_video(frames: np.ndarray, faces: np.ndarray, base_features: np.nda
                     rest_vertices: np.ndarray, camera: Camera, feature_size: tuple[int, int],
                     realism: Realism, background: np.ndarray, *, noise: float = 0.0,
                     supersample: int = 8, seed: int = 0, labels: np.ndarray | None = None,
-                    symmetry_vertices: np.ndarray | None = None) -> np.ndarray:
+                    symmetry_vertices: np.ndarray | None = None,
+                    dropout_visible: np.ndarray | None = None) -> np.ndarray:
     """The feature video [L, A, h, w] of posed ``frames`` [L, N, 3] with ``realism``'s sharing,
     drift and dropout (the turn is part of the motion: :func:`apply_turn` the frames first).
 
@@ -478,7 +479,9 @@ def realistic_video(frames: np.ndarray, faces: np.ndarray, base_features: np.nda
     asset's rest mesh, whose :func:`symmetry_plane` defines the mirror vertices and the dropped
     part (``symmetry_vertices`` [N, 3] instead where given: an asset's own rest pose when the
     features were laid out on another); labels: optional [N] limb labels (:func:`limb_labels`) to
-    choose the dropped-out limb from.
+    choose the dropped-out limb from; dropout_visible: optional [N] bool, the vertices the dropped
+    part is chosen among (default: those this camera sees in the first frame; a further view of
+    the same clip passes the first view's, so that every view loses the same part).
     """
     L, N = frames.shape[:2]
     sym = rest_vertices if symmetry_vertices is None else symmetry_vertices
@@ -488,7 +491,8 @@ def realistic_video(frames: np.ndarray, faces: np.ndarray, base_features: np.nda
                                       mirror, seed=realism.seed)
     fade = None
     if realism.dropout:  # a part the camera sees in the first frame
-        seen = first_frame_visible(frames, faces, camera, feature_size)
+        seen = (first_frame_visible(frames, faces, camera, feature_size) if dropout_visible is None
+                else np.asarray(dropout_visible, bool))
         fade = dropout_fade(L, lateral_part(sym, normal, offset, labels=labels, visible=seen), N)
     return render_feature_video(frames, faces, feats, camera, feature_size, supersample=supersample,
                                 noise=noise, background=background, seed=seed, fade=fade)

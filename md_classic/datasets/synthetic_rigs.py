@@ -865,7 +865,8 @@ def make_rig_case(kind: str = "humanoid", motion: str = "walk", n_frames: int = 
                   feature_size: tuple[int, int] = (88, 160), n_channels: int = 64,
                   noise: float = 0.02, supersample: int = 8, seed: int = 0,
                   azimuth_deg: float | None = None, elevation_deg: float = 10.0,
-                  rig: RigSpec | None = None, realism=None) -> RigCase:
+                  rig: RigSpec | None = None, realism=None,
+                  dropout_visible: np.ndarray | None = None) -> RigCase:
     """Build a rig, pose it with a motion, and render its feature video.
 
     kind: "humanoid", "smpl_sized" (:func:`make_smpl_sized_humanoid`) or "quadruped"; rig: a
@@ -878,7 +879,9 @@ def make_rig_case(kind: str = "humanoid", motion: str = "walk", n_frames: int = 
     unit-sized like the creature's), a smooth random background, ``noise``.
     realism: a :class:`md_classic.datasets.synthetic.Realism` (mirror sharing across the rest mesh's
     symmetry plane, drift, a limb's dropout, an abrupt turn, coarse features;
-    :func:`realistic_rig_video`); None = unique features.
+    :func:`~md_classic.datasets.synthetic.realistic_video`); None = unique features. dropout_visible: optional [N] bool, the
+    vertices to choose the dropped part among (:func:`~md_classic.datasets.synthetic.realistic_video`;
+    a second view of the same clip passes the first view's so that both lose the same limb).
     """
     if rig is not None:
         kind = rig.kind
@@ -913,7 +916,7 @@ def make_rig_case(kind: str = "humanoid", motion: str = "walk", n_frames: int = 
         labels = limb_labels(rig.parents, rig.skin_joints, rig.skin_weights)
         features = realistic_video(gt_vertices, rig.faces, vertex_features, model.rest_vertices, camera,
                                    (h, w), realism, background, noise=noise, supersample=supersample,
-                                   seed=seed, labels=labels)
+                                   seed=seed, labels=labels, dropout_visible=dropout_visible)
     return RigCase(rig=rig, model=model, gt_params=params, gt_vertices=gt_vertices,
                    gt_joints=gt_joints, camera=camera, camera_json=camera.to_dict(),
                    features=features, feature_size=(h, w), vertex_features=vertex_features,
