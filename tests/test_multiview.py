@@ -105,3 +105,21 @@ def test_cli_takes_further_views(two_views, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["views"] == 2 and len(rep["view_match_stats"]) == 1
     assert rep["view_match_stats"][0][1]["inlier_share"] > 0.3
+
+
+def test_a_second_view_helps_on_features_that_confuse_left_and_right(tmp_path):
+    """Both videos share each mirror pair's feature and drift (issue 14's realistic variant): the
+    look-alike handling runs, and the second view still recovers much of what one view misses
+    (measured 0.32 -> 0.17 of the static error; full size in docs/realistic_features_two_views.md)."""
+    from md_classic.datasets.synthetic import Realism
+
+    realism = Realism(share=1.0, drift=0.3)
+    a = make_rig_case("humanoid", "walk", realism=realism, **SIZE)
+    b = make_rig_case("humanoid", "walk", azimuth_deg=120.0, realism=realism, **SIZE)
+    write_rig_glb(tmp_path / "rig.glb", a.rig)
+    one = fit(tmp_path / "rig.glb", a.camera, a.features, model="skin", progress=False)
+    two = fit(tmp_path / "rig.glb", a.camera, a.features, model="skin", progress=False,
+              views=[(b.camera, b.features)])
+    assert one.correspondence.lookalike["applied"] and two.correspondence.lookalike["applied"]
+    r1, r2 = _ratio(one.joints, a), _ratio(two.joints, a)
+    assert r2 < 0.7 * r1, (r1, r2)
