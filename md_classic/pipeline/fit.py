@@ -581,7 +581,8 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
             _say(cfg, ("distant parts look alike" if share is None else
                        f"{100 * share:.0f}% of the reference vertices have a distant look-alike")
                  + ": ambiguous matches follow each vertex's motion; a first fit then finds which vertices "
-                   "each frame shows")
+                   "each frame shows"
+                 + ("" if views else " (a second view of the same motion, --view, resolves most of this)"))
             prob.matches, prob.lookalike["switched_share"] = track_candidates(prob.matches, prob.reference_frame)
     prob.views = [setup_view(prob, c, f, image_size=cfg.model.image_size, backend=cfg.backend, matching=mc)
                   for c, f in views]
