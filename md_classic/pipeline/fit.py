@@ -584,6 +584,8 @@ def match(prob: FitProblem, *, views=(), tracks=None) -> FitProblem:
                    "each frame shows"
                  + ("" if views else " (a second view of the same motion, --view, resolves most of this)"))
             prob.matches, prob.lookalike["switched_share"] = track_candidates(prob.matches, prob.reference_frame)
+    if views:
+        _say(cfg, f"matching the vertices each further view sees ({len(views)} view{'s' if len(views) > 1 else ''})")
     prob.views = [setup_view(prob, c, f, image_size=cfg.model.image_size, backend=cfg.backend, matching=mc)
                   for c, f in views]
     prob.timings["matching"] = time.perf_counter() - t
@@ -784,6 +786,8 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         _say(cfg, f"the late frames keep {record['late_kept_ratio']:.2f} of the early frames' matches "
                   "(the object turns?): continuing the probe without a re-fit")
         return continue_probe([])
+    _say(cfg, f"first fit done: {100 * record['dropped_share']:.0f}% of the matches are of vertices its pose "
+              "shows in no feature pixel; fitting again from the rest pose without them")
     try:
         record["render_objective"] = {"probe": _render_objective(prob, fit_model, probe.params)}
     except KeyboardInterrupt:  # between two fits: keep the probe's result
@@ -795,6 +799,7 @@ def _lookalike_fit(prob: FitProblem, corr, fit_model, obj_model, obj_matches, vi
         _say(cfg, "the re-fit without unseen vertices' matches renders worse than the probe"
                   + (" already after its first stage" if verdict == "given up" else "") + ": continuing the probe")
         return continue_probe([("re-fit (discarded): ", refit, True)])
+    _say(cfg, "the re-fit renders the video better than the first fit: kept")
     return _chained(refit, [("occlusion probe: ", probe, True)], "")
 
 
