@@ -66,6 +66,21 @@ def _seen_first(realism, frames, faces, cam, fs):
     return first_frame_visible(frames, faces, cam, fs)
 
 
+_SCRATCH = None  # this process's scratch folder (tempfile.TemporaryDirectory), removed at exit
+
+
+def _scratch_dir() -> str:
+    """A new empty folder for one case's files (a rig's glb, the bunny's camera), inside one
+    scratch folder per process that is removed when the process exits: a run builds up to ~100
+    cases, and each used to leave its own temporary folder behind."""
+    global _SCRATCH
+    import tempfile
+
+    if _SCRATCH is None:
+        _SCRATCH = tempfile.TemporaryDirectory(prefix="md_classic_pose_fitting_")
+    return tempfile.mkdtemp(dir=_SCRATCH.name)
+
+
 def _v2f(realism):
     return 8 if realism is None else int(realism.video_to_feature)
 
@@ -142,12 +157,10 @@ def case_rig(kind, motion):
                                azimuth_deg=az, realism=realism,
                                dropout_visible=_seen_first(realism, c.gt_vertices, c.model.faces, c.camera, fs))
             views = [(c2.camera, c2.features)]
-        import tempfile
-
         from md_classic.models.gltf_skin import load_gltf_skin
         from md_classic.datasets.synthetic_rigs import write_rig_glb
 
-        glb = os.path.join(tempfile.mkdtemp(), "rig.glb")
+        glb = os.path.join(_scratch_dir(), "rig.glb")
         write_rig_glb(glb, c.rig)
         asset = load_gltf_skin(glb)
         # mesh_file: (glTF path, clip time to pose it at or None), for fitting with another checkout
@@ -230,10 +243,7 @@ def case_bunny_bend(noise, fs=(88, 160), channels=64, L=16, view2=False, realism
         frames, _ = apply_turn(frames)
     feats = _video(frames, F, Vn, cam, fs, channels, noise, realism=realism)
     gt = (frames - offset) / scale  # back to the OBJ's units
-    import tempfile
-
-    d = tempfile.mkdtemp()
-    cam_path = os.path.join(d, "params.json")
+    cam_path = os.path.join(_scratch_dir(), "params.json")
     with open(DATA / "bunny" / "params.json") as fh:
         params = json.load(fh)
     with open(cam_path, "w") as fh:
