@@ -879,9 +879,9 @@ def make_rig_case(kind: str = "humanoid", motion: str = "walk", n_frames: int = 
     unit-sized like the creature's), a smooth random background, ``noise``.
     realism: a :class:`md_classic.datasets.synthetic.Realism` (mirror sharing across the rest mesh's
     symmetry plane, drift, a limb's dropout, an abrupt turn, coarse features;
-    :func:`~md_classic.datasets.synthetic.realistic_video`); None = unique features. dropout_visible: optional [N] bool, the
-    vertices to choose the dropped part among (:func:`~md_classic.datasets.synthetic.realistic_video`;
-    a second view of the same clip passes the first view's so that both lose the same limb).
+    :func:`~md_classic.datasets.synthetic.realistic_video`); None = unique features.
+    dropout_visible: optional [N] bool, the vertices to choose the dropped part among (a second
+    view of the same clip passes the first view's, so that both lose the same limb).
     """
     if rig is not None:
         kind = rig.kind
