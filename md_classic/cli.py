@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="md_classic_demo", help="output directory (default ./md_classic_demo)")
     d.add_argument("--force", action="store_true", help="replace --out even if md_classic did not write it")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--realistic", action="store_true",
+                   help="features made the way real video-model features fail: mirror-image vertices share "
+                        "one feature, every feature drifts over the clip")
     return p
 
 
@@ -159,7 +162,7 @@ def main(argv=None) -> int:
             if args.command == "demo":
                 from .datasets.demo import run_demo
 
-                run_demo(args.out, progress=not args.quiet, force=args.force)
+                run_demo(args.out, progress=not args.quiet, force=args.force, realistic=args.realistic)
                 return interrupt.exit_code(0)
         except InputError as e:
             print(f"md-classic: error: {e}", file=sys.stderr)

@@ -233,6 +233,29 @@ def test_demo_small(tmp_path):
     assert rig["ratio"] < 1.0
 
 
+def test_demo_realistic_fits_features_made_like_real_ones(tmp_path):
+    """``demo --realistic``: the same two cases with mirror-shared, drifting features; the
+    written inputs are those features (not the unique ones), and the record says which."""
+    import io
+
+    from md_classic.datasets.demo import run_demo
+    from md_classic.datasets.synthetic_rigs import make_rig_case
+
+    size = dict(feature_size=(22, 40), n_frames=6, n_channels=8)
+    out, buf = tmp_path / "demo", io.StringIO()
+    errs = run_demo(str(out), progress=False, stream=buf, realistic=True, **size)
+    assert "realistic features" in buf.getvalue() and np.isfinite(errs["ratio"])
+    record = json.loads((out / "demo_errors.json").read_text())
+    assert record["features"] == "realistic" and np.isfinite(record["humanoid_walk_rig"]["ratio"])
+    written = np.load(out / "rig" / "inputs" / "features.npy")
+    unique = make_rig_case("humanoid", "walk", n_frames=6, feature_size=(22, 40), n_channels=8, noise=0.02).features
+    assert written.shape == unique.shape and not np.allclose(written, unique, atol=1e-3)
+    from md_classic.cli import build_parser
+
+    assert build_parser().parse_args(["demo", "--realistic"]).realistic
+    assert not build_parser().parse_args(["demo"]).realistic
+
+
 def _fit_command(p):
     return ["fit", "--mesh", p["mesh"], "--camera", p["camera"], "--features", p["features"], "--no-preview", "--quiet"]
 

@@ -26,7 +26,7 @@ def motion_errors(vertices: np.ndarray, gt_frames: np.ndarray) -> dict:
             "fit_over_diagonal": fit / diag, "static_over_diagonal": static / diag}
 
 
-def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream):
+def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream, realism=None):
     """A procedural rigged humanoid walking: fit its skeleton, compare joints with the truth."""
     import tempfile
 
@@ -36,7 +36,7 @@ def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream):
     from .synthetic_rigs import make_rig_case, save_rig_case, write_rig_glb
 
     case = make_rig_case("humanoid", "walk", n_frames=n_frames, feature_size=tuple(feature_size),
-                         n_channels=n_channels, noise=noise)
+                         n_channels=n_channels, noise=noise, realism=realism)
     with tempfile.TemporaryDirectory() as d:
         write_rig_glb(os.path.join(d, "character.glb"), case.rig)
         asset = load_gltf_skin(os.path.join(d, "character.glb"))
@@ -49,28 +49,52 @@ def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream):
     static = float(mpjpe(np.repeat(gj[:1], L, 0), gj).mean())
     errs = {"mpjpe_fit_m": fit_e, "mpjpe_static_m": static, "ratio": fit_e / static}
     print(f"demo: rig fit in {result.timings['total']:.1f} s; MPJPE fit {100 * fit_e:.1f} cm  static "
-          f"first frame {100 * static:.1f} cm  (fit/static = {fit_e / static:.2f})", file=stream)
+          f"first frame {100 * static:.1f} cm  (fit/static = {fit_e / static:.2f}); {_verdict(result)}",
+          file=stream)
     return result, errs, lambda path: save_rig_case(case, path)
+
+
+def _verdict(result) -> str:
+    """The fit's quality verdict in a few words (md_classic.matching.quality; no ground truth)."""
+    q = result.quality or {}
+    if not q:
+        return "quality not checked"
+    if q.get("ok"):
+        return "quality check passed"
+    reasons = sorted({r for fr in q.get("frames", []) for r in fr.get("flags", [])})
+    return f"quality check flags frame(s) {', '.join(str(x) for x in q.get('flagged', []))} ({'; '.join(reasons)})"
+
+
+# --realistic: features made the way real video-model features fail (issue 14's realistic variant)
+REALISTIC_SHARE, REALISTIC_DRIFT = 1.0, 0.3
 
 
 def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames: int = 16,
              n_channels: int = 64, noise: float = 0.02, progress: bool = True, fps: float = 16.0,
-             stream=sys.stdout, force: bool = False) -> dict:
+             stream=sys.stdout, force: bool = False, realistic: bool = False) -> dict:
     """Build the synthetic case, fit it, print the comparison and write the outputs.
 
     ``out_dir`` is checked first: it must be new, empty or an earlier md_classic output
     (``force``: any folder but the current or home directory; InputError otherwise).
+    ``realistic``: both videos' features are made the way real video-model features fail
+    (mirror-image vertices share one feature, every feature drifts by 30% of its length over
+    the clip: :class:`~md_classic.datasets.synthetic.Realism`) instead of telling every vertex
+    apart.
     """
     from ..io.output_dir import check_fps, check_output_dir
 
     check_fps(fps)
     check_output_dir(out_dir, force=force)
     from ..pipeline.fit import fit
-    from .synthetic import make_case, save_case
+    from .synthetic import Realism, make_case, save_case
 
+    realism = Realism(share=REALISTIC_SHARE, drift=REALISTIC_DRIFT) if realistic else None
     t0 = time.perf_counter()
     case = make_case(n_frames=n_frames, feature_size=tuple(feature_size), n_channels=n_channels,
-                     noise=noise)
+                     noise=noise, realism=realism)
+    if realistic:
+        print("demo: realistic features: mirror-image vertices share one feature and every feature "
+              f"drifts by {100 * REALISTIC_DRIFT:.0f}% of its length over the clip", file=stream)
     t_case = time.perf_counter() - t0
     print(f"demo: procedural creature ({len(case.vertices)} vertices, {len(case.faces)} faces), "
           f"{n_frames} frames of {n_channels}-channel features at {feature_size[0]}x{feature_size[1]} "
@@ -80,9 +104,10 @@ def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames:
     print(f"demo: fit in {result.timings['total']:.1f} s, {result.n_evaluations} objective evaluations",
           file=stream)
     print(f"demo: mean per-vertex error  fit {errs['fit']:.4f}  static first frame {errs['static']:.4f}  "
-          f"(fit/static = {errs['ratio']:.2f}; mesh height 1.0)", file=stream)
+          f"(fit/static = {errs['ratio']:.2f}; mesh height 1.0); {_verdict(result)}", file=stream)
 
-    rig_result, rig_errs, rig_inputs = run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream)
+    rig_result, rig_errs, rig_inputs = run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream,
+                                                    realism)
 
     def extra(tmp):
         import json
@@ -91,7 +116,8 @@ def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames:
         rig_result.save(os.path.join(tmp, "rig"), fps=fps)
         rig_inputs(os.path.join(tmp, "rig", "inputs"))
         with open(os.path.join(tmp, "demo_errors.json"), "w") as fh:
-            json.dump({"creature_njf": errs, "humanoid_walk_rig": rig_errs}, fh, indent=2)
+            json.dump({"features": "realistic" if realistic else "unique", "creature_njf": errs,
+                       "humanoid_walk_rig": rig_errs}, fh, indent=2)
 
     result.save(out_dir, fps=fps, extra=extra, force=force)
     print(f"demo: wrote {os.path.abspath(out_dir)}/ (result.npz, frames/, animation.glb, "
