@@ -189,3 +189,21 @@ def test_loss_plot_follows_the_history():
     page = render_report_html({"model": "<script>alert(1)</script>", "n_frames": 0, "loss_history": hist},
                               version_info={"x": "1"})
     assert "<script>" not in page and "&lt;script&gt;" in page
+
+
+def test_report_says_what_the_look_alike_handling_did(fitted):
+    """The summary has one line on the look-alike handling (report.json ``lookalike``) and the
+    camera count of a several-view fit; a fit without such a record shows neither."""
+    _, out = fitted
+    rep = json.loads((out / "report.json").read_text())
+    rec = {"mode": "auto", "lookalike_share": 0.468, "applied": True, "dropped_share": 0.4365, "kept": "refit"}
+    page = render_report_html(dict(rep, lookalike=rec, views=2))
+    assert ("<td>look-alike parts</td><td>handled (47% of the reference vertices have a distant look-alike); "
+            "the first fit dropped 44% of the matches; kept: the re-fit</td>") in page
+    assert "<td>views (cameras)</td><td>2</td>" in page
+    turned = render_report_html(dict(rep, lookalike=dict(rec, kept="tracked")))
+    assert "kept: the first fit, continued" in turned
+    off = render_report_html(dict(rep, lookalike={"mode": "auto", "lookalike_share": 0.02, "applied": False}))
+    assert "<td>look-alike parts</td><td>not handled (2% of the reference vertices" in off
+    plain = render_report_html(dict(rep, lookalike=None, views=None))
+    assert "look-alike parts" not in plain and "views (cameras)" not in plain

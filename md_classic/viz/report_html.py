@@ -202,6 +202,25 @@ code{font-size:11.5px;word-break:break-all}.scroll{overflow-x:auto}
 """
 
 
+def _lookalike_text(record) -> str | None:
+    """One line on the look-alike handling of a correspondence fit (report.json ``lookalike``):
+    whether it ran, why, and what it kept; None where the fit has no such record."""
+    if not isinstance(record, dict):
+        return None
+    share = record.get("lookalike_share")
+    why = (f"{100 * share:.0f}% of the reference vertices have a distant look-alike"
+           if isinstance(share, (int, float)) else f"--lookalike {record.get('mode')}")
+    if not record.get("applied"):
+        return f"not handled ({why})"
+    parts = [f"handled ({why})"]
+    if isinstance(record.get("dropped_share"), (int, float)):
+        parts.append(f"the first fit dropped {100 * record['dropped_share']:.0f}% of the matches")
+    kept = record.get("kept")
+    if kept:
+        parts.append("kept: the re-fit" if kept == "refit" else "kept: the first fit, continued")
+    return "; ".join(parts)
+
+
 def render_report_html(report: dict, gif: bytes | None = None, still: np.ndarray | None = None,
                        version_info: dict | None = None) -> str:
     """The report page for ``report`` (report.json's dict); ``gif``: preview.gif's bytes;
@@ -221,6 +240,11 @@ def render_report_html(report: dict, gif: bytes | None = None, still: np.ndarray
                ("quality risk (0 is best)", q.get("risk")),
                ("render error over the unmoved mesh's", q.get("relative_render_error")), ("fps", report.get("fps")),
                ("message", report.get("message")), ("interrupted", report.get("interrupted"))]
+    if report.get("views"):
+        summary.insert(3, ("views (cameras)", report.get("views")))
+    lookalike = _lookalike_text(report.get("lookalike"))
+    if lookalike is not None:
+        summary.insert(-2, ("look-alike parts", lookalike))
     summary_html = "<table class='summary'>" + "".join(
         f"<tr><td>{_e(k)}</td><td>{_fmt(v)}</td></tr>" for k, v in summary) + "</table>"
 
