@@ -39,7 +39,7 @@ from .errors import InputError
 STATUSES = ("done", "failed", "rejected", "skipped")
 # Columns of results.parquet / results.csv, in order (see COLUMN_DOC).
 COLUMNS = ("job_id", "line", "status", "error", "wall_s", "loss", "mean_fit_error", "quality",
-           "quality_score", "quality_risk", "flagged_frames", "output", "inputs_hash")
+           "quality_score", "quality_risk", "flagged_frames", "lookalike", "output", "inputs_hash")
 COLUMN_DOC = {
     "job_id": "the job's id (its output folder's name)",
     "line": "the job's line in the manifest (1-based; CSV: the file line of the row)",
@@ -52,6 +52,8 @@ COLUMN_DOC = {
     "quality_score": "report.json quality.score (0..1, higher is better)",
     "quality_risk": "report.json quality.risk (0 is best: render error over the unmoved mesh's plus self-intersection)",
     "flagged_frames": "how many frames the quality signal flagged",
+    "lookalike": "handled / not handled: whether distant parts looked alike and the look-alike handling ran "
+                 "(report.json lookalike.applied; empty where the fit has no such record)",
     "output": "the job's output folder (absolute)",
     "inputs_hash": "sha256 of the input files' contents and the resolved options",
 }
@@ -528,7 +530,8 @@ def run_job(job: Job, out: str, reject_flagged: bool = True, min_quality_score: 
     row.update(loss=float(report["loss"]), mean_fit_error=float(report["mean_fit_error"]),
                quality_score=None if q.get("score") is None else float(q["score"]),
                quality_risk=None if q.get("risk") is None else float(q["risk"]),
-               flagged_frames=len(q.get("flagged", [])) if q else None)
+               flagged_frames=len(q.get("flagged", [])) if q else None,
+               lookalike=_lookalike_column(report.get("lookalike")))
     if result.interrupted:
         row.update(status="failed", error="the fit was interrupted (best result so far written)",
                    quality=("ok" if q.get("ok") else "failed") if q else "not checked")
@@ -537,6 +540,13 @@ def run_job(job: Job, out: str, reject_flagged: bool = True, min_quality_score: 
     row.update(status=status, error=reason, quality=column)
     _write_json_atomic(_record_path(out, job.id), {**row, "run_id": run_id})
     return row
+
+
+def _lookalike_column(record) -> str | None:
+    """The ``lookalike`` column of a fit's report.json ``lookalike`` record."""
+    if not isinstance(record, dict):
+        return None
+    return "handled" if record.get("applied") else "not handled"
 
 
 # ----------------------------------------------------------------------------- the batch (driver side)

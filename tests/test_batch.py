@@ -142,6 +142,7 @@ def test_first_run_table(runs):
         assert float(r["quality_risk"]) == pytest.approx(rep["quality"]["risk"]) and float(r["quality_risk"]) >= 0
         assert float(r["wall_s"]) > 0 and r["output"] == str(out / jid)
         assert len(r["inputs_hash"]) == 64 and r["line"] == str([j["id"] for j in JOBS].index(jid) + 1)
+        assert r["lookalike"] == ("handled" if rep["lookalike"]["applied"] else "not handled")
     for jid in ("good_a", "good_b", "crash"):
         assert t[jid]["quality"] == "ok" and t[jid]["error"] == ""
     assert (out / "good_a" / "preview.gif").is_file() and not (out / "good_b" / "preview.gif").exists()
@@ -344,3 +345,11 @@ def test_verdict_rule():
             {"job_id": "c", "status": "skipped", "error": None, "quality_risk": 0.7},
             {"job_id": "d", "status": "rejected", "quality_risk": 0.9}]
     assert [r["job_id"] for r in batch.riskiest_jobs(rows)] == ["c", "a"]
+
+
+def test_lookalike_column_reads_the_report_record():
+    from md_classic.batch import _lookalike_column
+
+    assert _lookalike_column({"mode": "auto", "lookalike_share": 0.47, "applied": True}) == "handled"
+    assert _lookalike_column({"mode": "auto", "lookalike_share": 0.02, "applied": False}) == "not handled"
+    assert _lookalike_column(None) is None
