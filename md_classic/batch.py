@@ -855,6 +855,24 @@ def add_batch_arguments(p: argparse.ArgumentParser) -> None:
     p.set_defaults(run=run_batch)
 
 
+def summary_lines(rows: list[dict], out: str) -> list[str]:
+    """The batch's closing lines on stdout: the status counts, the jobs whose features had
+    look-alike parts (the fits most worth a look for swapped limbs) and the riskiest jobs."""
+    c = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
+    lines = [f"md-classic batch: {len(rows)} jobs: {c['done']} done, {c['failed']} failed, "
+             f"{c['rejected']} rejected, {c['skipped']} skipped -> {os.path.join(os.path.abspath(out), 'results.csv')}"]
+    handled = [r["job_id"] for r in rows if r.get("lookalike") == "handled"]
+    if handled:
+        shown = ", ".join(handled[:8]) + (", ..." if len(handled) > 8 else "")
+        lines.append(f"md-classic batch: {len(handled)} of {len(rows)} jobs had look-alike parts "
+                     f"(column lookalike): {shown}")
+    riskiest = riskiest_jobs(rows)
+    if riskiest:
+        lines.append("md-classic batch: highest quality risk (review first): "
+                     + ", ".join(f"{r['job_id']} {r['quality_risk']:.2f}" for r in riskiest))
+    return lines
+
+
 def run_batch(args) -> int:
     """``md-classic batch``: 0 when no job failed, 4 when some did, 130 on Ctrl-C (2: bad manifest)."""
     if args.workers is not None and args.workers < 1:
@@ -870,17 +888,12 @@ def run_batch(args) -> int:
         from . import interrupt
 
         return interrupt.exit_code()
-    c = {s: sum(r["status"] == s for r in rows) for s in STATUSES}
-    print(f"md-classic batch: {len(rows)} jobs: {c['done']} done, {c['failed']} failed, "
-          f"{c['rejected']} rejected, {c['skipped']} skipped -> {os.path.join(os.path.abspath(args.out), 'results.csv')}")
-    riskiest = riskiest_jobs(rows)
-    if riskiest:
-        print("md-classic batch: highest quality risk (review first): "
-              + ", ".join(f"{r['job_id']} {r['quality_risk']:.2f}" for r in riskiest))
+    for line in summary_lines(rows, args.out):
+        print(line)
     for r in rows:
         if r["status"] == "failed":
             print(f"md-classic batch: {r['job_id']} failed: {r['error']}", file=sys.stderr)
-    return 4 if c["failed"] else 0
+    return 4 if any(r["status"] == "failed" for r in rows) else 0
 
 
 def riskiest_jobs(rows: list[dict], n: int = 5) -> list[dict]:

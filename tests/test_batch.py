@@ -353,3 +353,17 @@ def test_lookalike_column_reads_the_report_record():
     assert _lookalike_column({"mode": "auto", "lookalike_share": 0.47, "applied": True}) == "handled"
     assert _lookalike_column({"mode": "auto", "lookalike_share": 0.02, "applied": False}) == "not handled"
     assert _lookalike_column(None) is None
+
+
+def test_summary_names_the_jobs_with_look_alike_parts(tmp_path):
+    from md_classic.batch import COLUMNS, summary_lines
+
+    def row(jid, status, lookalike, risk):
+        return dict({c: None for c in COLUMNS}, job_id=jid, status=status, lookalike=lookalike, quality_risk=risk)
+
+    rows = [row("a", "done", "handled", 0.4), row("b", "done", "not handled", 0.1),
+            row("c", "rejected", "handled", 0.9), row("d", "failed", None, None)]
+    lines = summary_lines(rows, str(tmp_path))
+    assert lines[0].startswith("md-classic batch: 4 jobs: 2 done, 1 failed, 1 rejected, 0 skipped")
+    assert "md-classic batch: 2 of 4 jobs had look-alike parts (column lookalike): a, c" in lines
+    assert not any("look-alike" in x for x in summary_lines(rows[1:2], str(tmp_path)))
