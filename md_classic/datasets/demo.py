@@ -55,14 +55,12 @@ def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream, re
 
 
 def _verdict(result) -> str:
-    """The fit's quality verdict in a few words (md_classic.matching.quality; no ground truth)."""
-    q = result.quality or {}
-    if not q:
-        return "quality not checked"
-    if q.get("ok"):
-        return "quality check passed"
-    reasons = sorted({r for fr in q.get("frames", []) for r in fr.get("flags", [])})
-    return f"quality check flags frame(s) {', '.join(str(x) for x in q.get('flagged', []))} ({'; '.join(reasons)})"
+    """The fit's quality verdict as ``md-classic fit`` prints it (:func:`md_classic.cli.quality_summary`),
+    with the flagged frames and their reasons where it failed."""
+    from ..cli import quality_summary
+
+    verdict, warning = quality_summary(result.quality, len(result.vertices))
+    return verdict if warning is None else f"{verdict}: {warning}"
 
 
 # --realistic: features made the way real video-model features fail (issue 14's realistic variant)

@@ -276,10 +276,11 @@ def _build_model(model, mesh, V_in, F_in, camera, normalise, max_vertices, betas
 
 
 # The dtype of the posing products during the fit (AnimationModel.posing_dtype): an LBS rig's
-# dense skinning products and the handle-NJF model's [Z | rest | 1] products. They are the largest kernels of an evaluation, and in float32
-# the pair runs 2.4-2.9x faster than in float64 at 3k-7k vertices (one BLAS thread). Vertex
-# positions then carry ~1e-7 relative rounding (about 1e-5 feature pixels), far below any
-# match's error; the loss, the joint transforms and the gradients' 3x3 algebra stay float64.
+# dense skinning products and the handle-NJF model's [Z | rest | 1] products. They are the
+# largest kernels of an evaluation, and in float32 the pair runs 2.4-2.9x faster than in
+# float64 at 3k-7k vertices (one BLAS thread). Vertex positions then carry ~1e-7 relative
+# rounding (about 1e-5 feature pixels), far below any match's error; the loss, the joint
+# transforms and the gradients' 3x3 algebra stay float64.
 FIT_POSING_DTYPE = np.float32
 
 MAX_VIDEO_PER_FEATURE = 64  # largest ratio of the camera's image side to the feature map's
