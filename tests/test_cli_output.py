@@ -121,6 +121,9 @@ def test_demo_refuses_a_user_folder(tmp_path, capsys):
     assert main(["demo", "--out", str(user), "--quiet"]) == 2
     one_error_line(capsys.readouterr().err, "not written by md_classic")
     assert tree(user) == {"thesis.tex": b"x"}
+    assert main(["demo", "--realistic", "--out", str(user), "--quiet"]) == 2  # the same check first
+    one_error_line(capsys.readouterr().err, "not written by md_classic")
+    assert tree(user) == {"thesis.tex": b"x"}
 
 
 def test_compare_refuses_a_user_folder(case_files, tmp_path, capsys):
