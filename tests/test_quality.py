@@ -1,10 +1,15 @@
 """The quality signal flags corrupted frames without ground truth."""
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from md_classic.pipeline.fit import fit
 from md_classic.optim.optimize import SmoothOptions
 from md_classic.datasets.synthetic import feature_field, make_case, render_feature_video
+
+DATA = Path(os.environ.get("MD_CLASSIC_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
 @pytest.fixture(scope="module")
@@ -83,3 +88,48 @@ def test_a_part_that_vanishes_from_the_features_is_flagged_in_those_frames():
         assert all(0.0 <= f["lost_share"] <= 1.0 for f in frames)
     assert lost["unique"] == set()
     assert lost["dropout"] <= set(range(5, 10)) and len(lost["dropout"] & {6, 7, 8}) >= 2
+
+
+def test_vanished_share_counts_vertices_that_stop_matching_not_those_that_never_match():
+    """A patch that matches all clip long and stops in frames 6-8 is counted there; vertices
+    that match poorly in every frame (noise, drift, a thin part) are not counted at all."""
+    from md_classic.matching.quality import vanished_shares
+
+    rng = np.random.default_rng(0)
+    L, n = 16, 1000
+    fitted = 0.9 + 0.05 * rng.standard_normal((L, n))
+    fitted[:, :100] = 0.3 + 0.04 * rng.standard_normal((L, 100))  # never match: not counted
+    fitted[6:9, 100:140] = 0.2  # a patch (4%) vanishes in frames 6-8
+    fitted[0] = 1.0
+    s = vanished_shares(fitted, reference_frame=0)
+    assert s.shape == (L,)
+    np.testing.assert_allclose(s[6:9], 0.04)
+    assert np.all(s[[l for l in range(L) if l not in (6, 7, 8)]] == 0.0)
+    # the plain share below 0.5 sees the patch as a rise of 0.04 on a floor of about 0.1
+    plain = (fitted < 0.5).mean(axis=1)
+    assert plain[6] - np.median(plain[1:]) < 0.06  # the old rule's threshold: missed
+    assert vanished_shares(fitted[:, :0], 0).tolist() == [0.0] * L
+    assert vanished_shares(fitted[:1], 0).tolist() == [0.0]
+
+
+@pytest.mark.skipif(not (DATA / "bunny" / "data.obj").exists(),
+                    reason="needs ../shared/data/bunny (the torch repository's bunny); set MD_CLASSIC_DATA")
+def test_a_small_part_that_vanishes_is_flagged_on_the_bunny():
+    """The bunny's dropout part is 8% of its vertices (under 5% of the matched ones): the
+    faded frames (6-8) are flagged, the same bend on realistic features without the dropout is
+    not. Measured: the plain share of lost vertices (the earlier rule) rose by 0.045 there,
+    below its 0.06 threshold, and flagged nothing."""
+    from helpers import load_benchmark
+
+    pf = load_benchmark("pose_fitting")
+    flag = "part of the object does not match the video"
+    got = {}
+    for v in ("realistic", "dropout"):
+        case = pf.build_case("bunny_bend", 0.02, v)
+        r = fit(case["mesh"], case["camera"], case["features"], model=case["model"],
+                image_size=case.get("image_size"), progress=False)
+        frames = r.extra["quality"]["frames"]
+        got[v] = {f["frame"] for f in frames if flag in f["flags"]}
+        assert all(0.0 <= f["vanished_share"] <= f["lost_share"] <= 1.0 for f in frames)
+    assert got["realistic"] == set()
+    assert got["dropout"] <= set(range(5, 10)) and len(got["dropout"] & {6, 7, 8}) >= 2, got

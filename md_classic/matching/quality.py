@@ -136,6 +136,21 @@ def fitted_cosine(fit_vertices: np.ndarray, rows: np.ndarray, vertex_features: n
     return fitted_cosines(fit_vertices, rows, vertex_features, features, camera).mean(axis=1)
 
 
+def vanished_shares(fitted: np.ndarray, reference_frame: int, lost_cosine: float = 0.5,
+                    drop: float = 0.3) -> np.ndarray:
+    """[L] per frame, the share of vertices whose fitted cosine ``fitted`` [L, n] (as
+    :func:`fitted_cosines`) is below ``lost_cosine`` and at least ``drop`` below the vertex's
+    own median over the frames other than ``reference_frame``: vertices that usually match the
+    video and stop matching in that frame. 0 everywhere when n = 0 or there is one frame."""
+    fitted = np.asarray(fitted, np.float64)
+    L, n = fitted.shape
+    others = [l for l in range(L) if l != reference_frame]
+    if n == 0 or not others:
+        return np.zeros(L)
+    own = np.median(fitted[others], axis=0)  # [n] each vertex's usual fitted cosine
+    return ((fitted < lost_cosine) & (fitted < own[None, :] - drop)).mean(axis=1)
+
+
 def body_rotation_steps(fit_vertices: np.ndarray) -> np.ndarray:
     """[L] rotation angle (radians) of the best rigid fit (Kabsch) of each frame's vertices onto
     the previous frame's; 0 for frame 0."""
@@ -179,7 +194,7 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
                  features, camera: Camera, reference_frame: int, *, fit_error: np.ndarray,
                  static_error: np.ndarray, max_penetration: float = 0.02,
                  min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0, lost_cosine: float = 0.5,
-                 max_lost_rise: float = 0.06) -> dict:
+                 vanish_drop: float = 0.3, max_vanished_rise: float = 0.03) -> dict:
     """Add the plausibility signals to a :func:`frame_quality` record (in place, returned).
 
     Per frame: ``interpenetration`` (:func:`interpenetration`, above the reference frame's),
@@ -188,11 +203,19 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     reference's by ``max_penetration`` ("the fitted mesh penetrates itself"), its fitted
     cosine falls below ``min_cosine_ratio`` of the reference frame's neighbours' median
     ("features at the fitted vertices disagree", e.g. a turned body), or the body turns more
-    than ``max_turn_deg`` within one frame, or the share of matched vertices whose fitted cosine
-    is below ``lost_cosine`` rises more than ``max_lost_rise`` above its median over the clip
-    ("part of the object does not match the video": a part that vanished from the features, as
-    in the issue-14 dropout variant, where it rises by 0.07-0.12 against at most 0.02 in the
-    other frames of the procedural rigs). ``risk`` (higher = worse, no ground truth): the
+    than ``max_turn_deg`` within one frame, or the ``vanished_share`` rises more than
+    ``max_vanished_rise`` above its median over the clip ("part of the object does not match
+    the video": a part that vanished from the features, as in the issue-14 dropout variant).
+    ``vanished_share``: the share of matched vertices whose fitted cosine in that frame is below
+    ``lost_cosine`` and at least ``vanish_drop`` below their own median over the clip; ``lost_share``
+    (reported, not flagged): the share below ``lost_cosine``.
+
+    Why a vertex's own median: a vertex that matches poorly all clip long (noise, drift, a thin
+    part) says nothing about one frame; one that matched and stops matching does. Over the
+    issue-14 benchmark's dropout fits (8 cases, noise 0.02 and 0.1, drift seeds 0-1) the
+    vanished share flags the faded frames in 32 of 32 fits, the plain lost share (rise above
+    0.06) in 25, with fewer flags on well-fitted frames (38 against 41; chosen on seed 0, held
+    out on seed 1: docs/issue14_realistic_features.md). ``risk`` (higher = worse, no ground truth): the
     :func:`relative_render_error` of ``fit_error`` [L] (the one :func:`frame_quality` was given)
     and ``static_error`` [L] (the per-frame fit error of the reference pose held still,
     :meth:`ReferenceObjective.static_error`) plus the mean excess
@@ -205,12 +228,13 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     pen = np.maximum(pen - pen[reference_frame], 0.0)
     fcv = fitted_cosines(fit_vertices, matches.vertices, vertex_features, features, camera)
     fc = fcv.mean(axis=1)
-    lost = (fcv < lost_cosine).mean(axis=1) if fcv.shape[1] else np.zeros(len(fc))
     others = [l for l in range(len(fc)) if l != reference_frame]
+    lost = (fcv < lost_cosine).mean(axis=1) if fcv.shape[1] else np.zeros(len(fc))
+    vanished = vanished_shares(fcv, reference_frame, lost_cosine, vanish_drop)
     fc_ref = float(np.median(fc[others])) if others else 1.0
     fc_top = float(np.quantile(fc[others], 0.9)) if others else 1.0
     turn = np.degrees(body_rotation_steps(fit_vertices))
-    lost_ref = float(np.median(lost[others])) if others else 0.0
+    vanished_ref = float(np.median(vanished[others])) if others else 0.0
     static = np.asarray(static_error, np.float64)
     for l, rec in enumerate(quality["frames"]):
         rec["static_cosine"] = float(1.0 - static[l]) if np.isfinite(static[l]) else None
@@ -218,6 +242,7 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
         rec["fitted_cosine"] = float(fc[l])
         rec["turn_deg"] = float(turn[l])
         rec["lost_share"] = float(lost[l])
+        rec["vanished_share"] = float(vanished[l])
         if l == reference_frame:
             continue
         if pen[l] > max_penetration:
@@ -226,7 +251,7 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
             rec["flags"].append("features at the fitted vertices disagree with the video")
         if turn[l] > max_turn_deg:
             rec["flags"].append("the body turns abruptly")
-        if lost[l] - lost_ref > max_lost_rise:
+        if vanished[l] - vanished_ref > max_vanished_rise:
             rec["flags"].append("part of the object does not match the video")
         if rec["flags"] and l not in quality["flagged"]:
             quality["flagged"].append(l)
