@@ -1,0 +1,178 @@
+"""How well the quality flag "part of the object does not match the video" finds vanished parts.
+
+The issue-14 dropout variant fades one limb's features into the background for a few frames
+mid-clip. This script fits every (case, variant, noise, drift seed) once with the default fit
+and judges two per-frame rules on the same fits, both computed from the fit's own report
+(``report.json`` ``quality.frames``), so no fit runs twice:
+
+* ``vanished`` (the default): the frame's ``vanished_share`` (matched vertices whose fitted
+  cosine is below 0.5 and at least 0.3 below their own median over the clip) rises more than
+  0.03 above its median over the clip;
+* ``lost`` (before, commit 94271a0): the frame's ``lost_share`` (every matched vertex below
+  0.5) rises more than 0.06 above its median.
+
+Counted: dropout fits with a flag in the faded frames (found); flags on well-fitted frames
+(per-frame PVE below ``--well-fitted`` of the static first frame's; in a dropout fit, outside
+its faded frames: false alarms); good fits (error ratio below 0.35, no dropout) with any flag.
+
+    python benchmarks/quality_flags.py [--cases a,b] [--variants unique,realistic,coarse,dropout]
+        [--noise 0.02,0.1] [--seeds 0,1] [--quick] [--out-dir DIR]
+
+Writes benchmarks/results/quality_flags.json and docs/results/quality_flags.md (dated, with
+the commit and the command).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import _report  # noqa: E402  (benchmarks/_report.py)
+from md_classic.core.metrics import pve  # noqa: E402
+from md_classic.io.atomic import atomic_write_text  # noqa: E402
+import pose_fitting as pf  # noqa: E402
+
+# rule name -> (report field, rise over the clip's median that flags a frame)
+RULES = {"vanished": ("vanished_share", 0.03), "lost": ("lost_share", 0.06)}
+GOOD_FIT = 0.35  # a fit with an error ratio below this counts as good
+
+
+def rule_flags(frames: list[dict], field: str, rise: float, reference_frame: int = 0) -> list[int]:
+    """Frames (indices) whose ``field`` exceeds its median over the other frames by ``rise``."""
+    x = np.array([f[field] for f in frames], np.float64)
+    others = [l for l in range(len(x)) if l != reference_frame]
+    if not others:
+        return []
+    ref = float(np.median(x[others]))
+    return [l for l in others if x[l] - ref > rise]
+
+
+def faded_frames(n_frames: int) -> list[int]:
+    """The frames in which the dropout variant's part is (partly) faded."""
+    from md_classic.datasets.synthetic import dropout_fade
+
+    return [int(l) for l in np.flatnonzero(dropout_fade(n_frames, [0], 1)[:, 0] > 0)]
+
+
+def fit_record(name: str, variant: str, noise: float, seed: int, quick: bool) -> dict | None:
+    """One default fit: its error ratio, per-frame error ratios and the report's quality frames."""
+    from md_classic.pipeline.fit import fit
+
+    case = pf.build_case(name, noise, variant, seed=seed, quick=quick)
+    if case is None:
+        return None
+    key = "MPJPE" if case["gt_joints"] is not None else "PVE"
+    t = time.perf_counter()
+    r = fit(case["mesh"], case["camera"], case["features"], model=case["model"], objective="correspondence",
+            image_size=case.get("image_size"), progress=False)
+    seconds = time.perf_counter() - t
+    V = r.vertices.astype(np.float64)
+    m = pf.evaluate(case, V, None if r.joints is None else r.joints.astype(np.float64))
+    gv = case["gt_vertices"]
+    per, static = pve(V, gv), pve(np.repeat(gv[:1], len(gv), 0), gv)
+    frames = r.extra["quality"]["frames"]
+    return {"case": name, "variant": variant, "noise": noise, "seed": seed, "metric": key,
+            "ratio": m[key] / pf.static_metrics(case)[key], "seconds": seconds,
+            "frame_ratio": [float(a / b) if b > 0 else None for a, b in zip(per, static)],
+            "frames": [{k: f[k] for k in ("frame", "lost_share", "vanished_share")} | {"flags": f["flags"]}
+                       for f in frames]}
+
+
+def judge(records: list[dict], well_fitted: float) -> dict:
+    """Per rule: found / dropout fits, false alarms (flags on well-fitted frames, outside the
+    faded ones) and the fits they fall in, good fits flagged."""
+    out = {}
+    for rule, (field, rise) in RULES.items():
+        found = dropout = alarms = good_flagged = good = 0
+        alarm_fits = []
+        for r in records:
+            flags = rule_flags(r["frames"], field, rise)
+            faded = set(faded_frames(len(r["frames"]))) if r["variant"] == "dropout" else set()
+            if faded:
+                dropout += 1
+                found += bool(faded & set(flags))
+            elif r["ratio"] < GOOD_FIT:
+                good += 1
+                good_flagged += bool(flags)
+            bad = [l for l in flags if l not in faded and r["frame_ratio"][l] is not None
+                   and r["frame_ratio"][l] < well_fitted]
+            alarms += len(bad)
+            if bad:
+                alarm_fits.append(f"{r['case']} {r['variant']} n{r['noise']:g} s{r['seed']}: {bad}")
+        out[rule] = {"found": found, "dropout_fits": dropout, "false_alarms": alarms,
+                     "alarm_fits": alarm_fits, "good_fits_flagged": good_flagged, "good_fits": good}
+    return out
+
+
+def markdown(summary: dict, records: list[dict], well_fitted: float) -> str:
+    rows = []
+    for rule, s in summary.items():
+        field, rise = RULES[rule]
+        rows.append([f"`{rule}`" + (" (default)" if rule == "vanished" else ""), f"`{field}` rise > {rise:g}",
+                     f"{s['found']}/{s['dropout_fits']}", f"{s['false_alarms']} in {len(s['alarm_fits'])} fits",
+                     f"{s['good_fits_flagged']}/{s['good_fits']}"])
+    table = _report.markdown_table(["rule", "flags a frame when", "dropout fits flagged in their faded frames",
+                                    f"flags on well-fitted frames (PVE < {well_fitted:g} of static)",
+                                    f"good fits (ratio < {GOOD_FIT:g}, no dropout) flagged"], rows)
+    fits = len(records)
+    lines = [f"{fits} default fits (cases x variants x noise x drift seeds; one fit each, both rules "
+             "judged on the same fits).", "", table, ""]
+    for rule, s in summary.items():
+        lines.append(f"False alarms of `{rule}`: " + ("; ".join(s["alarm_fits"]) or "none") + ".")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", default=",".join(pf.CASES))
+    ap.add_argument("--variants", default="unique,realistic,coarse,dropout",
+                    help=f"comma-separated of {', '.join(pf.VARIANTS)} (default unique,realistic,coarse,dropout)")
+    ap.add_argument("--noise", default="0.02,0.1")
+    ap.add_argument("--seeds", default="0,1", help="drift seeds (unique features run once)")
+    ap.add_argument("--well-fitted", type=float, default=0.4,
+                    help="a frame is well fitted below this per-frame PVE over the static pose's (default 0.4)")
+    ap.add_argument("--quick", action="store_true", help="the quick case size (8 frames, 44x80, 32 channels)")
+    ap.add_argument("--out-dir", default=None, help="write both files here instead")
+    args = ap.parse_args(argv)
+    for v in args.variants.split(","):
+        if v not in pf.VARIANTS:
+            sys.exit(f"unknown variant {v!r} ({', '.join(pf.VARIANTS)})")
+    for name in args.cases.split(","):
+        if name not in pf.CASES:
+            sys.exit(f"unknown case {name!r} ({', '.join(pf.CASES)})")
+    records = []
+    for name in args.cases.split(","):
+        for noise in (float(x) for x in args.noise.split(",")):
+            for variant in args.variants.split(","):
+                for seed in ([0] if variant == "unique" else [int(s) for s in args.seeds.split(",")]):
+                    rec = fit_record(name, variant, noise, seed, args.quick)
+                    if rec is None:
+                        print(f"{name}: skipped (data not available)", flush=True)
+                        break
+                    records.append(rec)
+                    fl = {rule: rule_flags(rec["frames"], *RULES[rule]) for rule in RULES}
+                    print(f"{name:15s} {variant:9s} noise {noise:<5g} seed {seed}  ratio {rec['ratio']:.3f}  "
+                          + "  ".join(f"{k}: {v}" for k, v in fl.items()), flush=True)
+    summary = judge(records, args.well_fitted)
+    body = markdown(summary, records, args.well_fitted)
+    print("\n" + body)
+    out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = out_dir / "quality_flags.json"
+    atomic_write_text(json_path, json.dumps({"summary": summary, "records": records}, indent=1))
+    page = _report.write_markdown("quality_flags", body, title="benchmarks/quality_flags.py: the vanished-part flag",
+                                  out_dir=args.out_dir)
+    print(f"wrote {json_path} and {page}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
