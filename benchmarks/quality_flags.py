@@ -130,6 +130,22 @@ def markdown(summary: dict, records: list[dict], well_fitted: float) -> str:
     return "\n".join(lines)
 
 
+TITLE = "benchmarks/quality_flags.py: the vanished-part flag"
+
+
+def _ours_or_absent(path: Path) -> bool:
+    """Whether ``path`` may be (over)written: absent, or a page / JSON this script wrote."""
+    if not path.exists():
+        return True
+    if not path.is_file():
+        return False
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    if path.suffix == ".md":
+        return head.startswith(f"# {TITLE}".encode())
+    return head.lstrip().startswith(b'{\n "summary": ')
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cases", default=",".join(pf.CASES))
@@ -148,6 +164,12 @@ def main(argv=None) -> dict:
     for name in args.cases.split(","):
         if name not in pf.CASES:
             sys.exit(f"unknown case {name!r} ({', '.join(pf.CASES)})")
+    out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"
+    json_path = out_dir / "quality_flags.json"
+    md_path = (Path(args.out_dir) if args.out_dir else _report.DOCS_RESULTS) / "quality_flags.md"
+    for path in (json_path, md_path):
+        if not _ours_or_absent(path):
+            sys.exit(f"{path}: exists and was not written by quality_flags.py; not overwriting it (choose another --out-dir)")
     records = []
     for name in args.cases.split(","):
         for noise in (float(x) for x in args.noise.split(",")):
@@ -164,11 +186,9 @@ def main(argv=None) -> dict:
     summary = judge(records, args.well_fitted)
     body = markdown(summary, records, args.well_fitted)
     print("\n" + body)
-    out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
-    json_path = out_dir / "quality_flags.json"
     atomic_write_text(json_path, json.dumps({"summary": summary, "records": records}, indent=1))
-    page = _report.write_markdown("quality_flags", body, title="benchmarks/quality_flags.py: the vanished-part flag",
+    page = _report.write_markdown("quality_flags", body, title=TITLE,
                                   out_dir=args.out_dir)
     print(f"wrote {json_path} and {page}")
     return summary

@@ -53,3 +53,15 @@ def test_a_quick_run_writes_its_page_and_json(tmp_path):
     assert page.startswith("# benchmarks/quality_flags.py") and "| `vanished` (default) |" in page
     data = json.loads((tmp_path / "quality_flags.json").read_text())
     assert len(data["records"]) == 1 and data["records"][0]["variant"] == "dropout"
+
+
+def test_a_run_does_not_overwrite_a_file_it_did_not_write(tmp_path):
+    import pytest
+
+    theirs = tmp_path / "quality_flags.md"
+    theirs.write_text("my notes\n")
+    with pytest.raises(SystemExit, match="not written by quality_flags.py"):
+        qf.main(["--quick", "--cases", "humanoid_walk", "--variants", "dropout", "--noise", "0.02",
+                 "--seeds", "0", "--out-dir", str(tmp_path)])
+    assert theirs.read_text() == "my notes\n"
+    assert not (tmp_path / "quality_flags.json").exists()
