@@ -12,8 +12,9 @@ and judges two per-frame rules on the same fits, both computed from the fit's ow
   0.5) rises more than 0.06 above its median.
 
 Counted: dropout fits with a flag in the faded frames (found); flags on well-fitted frames
-(per-frame PVE below ``--well-fitted`` of the static first frame's; in a dropout fit, outside
-its faded frames: false alarms); good fits (error ratio below 0.35, no dropout) with any flag.
+(the frame's error, MPJPE on the rigs and PVE on the NJF meshes, below ``--well-fitted`` of the
+static first frame's in that frame; in a dropout fit, outside its faded frames: false alarms);
+good fits (error ratio below 0.35, no dropout) with any flag.
 
     python benchmarks/quality_flags.py [--cases a,b] [--variants unique,realistic,coarse,dropout]
         [--noise 0.02,0.1] [--seeds 0,1] [--quick] [--out-dir DIR]
@@ -35,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import _report  # noqa: E402  (benchmarks/_report.py)
-from md_classic.core.metrics import pve  # noqa: E402
+from md_classic.core.metrics import mpjpe, pve  # noqa: E402
 from md_classic.io.atomic import atomic_write_text  # noqa: E402
 import pose_fitting as pf  # noqa: E402
 
@@ -75,8 +76,11 @@ def fit_record(name: str, variant: str, noise: float, seed: int, quick: bool) ->
     seconds = time.perf_counter() - t
     V = r.vertices.astype(np.float64)
     m = pf.evaluate(case, V, None if r.joints is None else r.joints.astype(np.float64))
-    gv = case["gt_vertices"]
-    per, static = pve(V, gv), pve(np.repeat(gv[:1], len(gv), 0), gv)
+    gv, gj = case["gt_vertices"], case["gt_joints"]
+    if gj is not None and r.joints is not None:  # the rigs: joints, as the error ratio
+        per, static = mpjpe(r.joints.astype(np.float64), gj), mpjpe(np.repeat(gj[:1], len(gj), 0), gj)
+    else:
+        per, static = pve(V, gv), pve(np.repeat(gv[:1], len(gv), 0), gv)
     frames = r.extra["quality"]["frames"]
     return {"case": name, "variant": variant, "noise": noise, "seed": seed, "metric": key,
             "ratio": m[key] / pf.static_metrics(case)[key], "seconds": seconds,
@@ -119,7 +123,7 @@ def markdown(summary: dict, records: list[dict], well_fitted: float) -> str:
                      f"{s['found']}/{s['dropout_fits']}", f"{s['false_alarms']} in {len(s['alarm_fits'])} fits",
                      f"{s['good_fits_flagged']}/{s['good_fits']}"])
     table = _report.markdown_table(["rule", "flags a frame when", "dropout fits flagged in their faded frames",
-                                    f"flags on well-fitted frames (PVE < {well_fitted:g} of static)",
+                                    f"flags on well-fitted frames (frame error < {well_fitted:g} of static)",
                                     f"good fits (ratio < {GOOD_FIT:g}, no dropout) flagged"], rows)
     fits = len(records)
     lines = [f"{fits} default fits (cases x variants x noise x drift seeds; one fit each, both rules "
@@ -154,7 +158,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--noise", default="0.02,0.1")
     ap.add_argument("--seeds", default="0,1", help="drift seeds (unique features run once)")
     ap.add_argument("--well-fitted", type=float, default=0.4,
-                    help="a frame is well fitted below this per-frame PVE over the static pose's (default 0.4)")
+                    help="a frame is well fitted below this per-frame error (MPJPE or PVE) over the static pose's "
+                         "(default 0.4)")
     ap.add_argument("--quick", action="store_true", help="the quick case size (8 frames, 44x80, 32 channels)")
     ap.add_argument("--out-dir", default=None, help="write both files here instead")
     args = ap.parse_args(argv)
