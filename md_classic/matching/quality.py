@@ -214,8 +214,8 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     part) says nothing about one frame; one that matched and stops matching does. Over the
     issue-14 benchmark's dropout fits (8 cases, noise 0.02 and 0.1, drift seeds 0-1) the
     vanished share flags the faded frames in 32 of 32 fits, the plain lost share (rise above
-    0.06) in 25, with as many flags on well-fitted frames (38) and fewer good fits flagged (7
-    against 9 of 46; thresholds chosen on seed 0, seed 1 held out: benchmarks/quality_flags.py,
+    0.06) in 25, with fewer flags on well-fitted frames (37 against 40) and fewer good fits
+    flagged (7 against 9 of 46; thresholds chosen on seed 0, seed 1 held out: benchmarks/quality_flags.py,
     docs/results/quality_flags.md). ``risk`` (higher = worse, no ground truth): the
     :func:`relative_render_error` of ``fit_error`` [L] (the one :func:`frame_quality` was given)
     and ``static_error`` [L] (the per-frame fit error of the reference pose held still,
