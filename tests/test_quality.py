@@ -133,3 +133,18 @@ def test_a_small_part_that_vanishes_is_flagged_on_the_bunny():
         assert all(0.0 <= f["vanished_share"] <= f["lost_share"] <= 1.0 for f in frames)
     assert got["realistic"] == set()
     assert got["dropout"] <= set(range(5, 10)) and len(got["dropout"] & {6, 7, 8}) >= 2, got
+
+
+def test_every_flag_reason_is_explained_in_the_report_docs_as_in_the_code():
+    """docs/report.md's table of flags is FLAG_HELP's, row for row (one source for report.html
+    and the docs), and every reason the code emits has its entry."""
+    import re
+
+    from md_classic.matching import quality as Q
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "report.md").read_text()
+    for reason, (when, cause, todo) in Q.FLAG_HELP.items():
+        assert f"| `{reason}` | {when} | {cause} | {todo} |" in page, reason
+    src = Path(Q.__file__).read_text()
+    emitted = set(re.findall(r"(?:reasons|\[\"flags\"\])\.append\((\w+)\)", src))
+    assert emitted and {getattr(Q, name) for name in emitted} == set(Q.FLAG_HELP)

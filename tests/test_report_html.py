@@ -207,3 +207,31 @@ def test_report_says_what_the_look_alike_handling_did(fitted):
     assert "<td>look-alike parts</td><td>not handled (2% of the reference vertices" in off
     plain = render_report_html(dict(rep, lookalike=None, views=None))
     assert "look-alike parts" not in plain and "views (cameras)" not in plain
+
+
+def test_report_explains_the_flags_it_shows(fitted):
+    """Below the per-frame table, each reason that flags a frame of this fit is explained
+    (matching.quality.FLAG_HELP: when, usual cause, what to do); a fit without flags has no
+    such table, and a reason the code does not know is listed without text."""
+    import html
+
+    from md_classic.matching.quality import FLAG_HELP
+
+    _, out = fitted
+    rep = json.loads((out / "report.json").read_text())
+    page = render_report_html(rep)
+    shown = sorted({f for r in rep["quality"]["frames"] for f in r["flags"]})
+    assert shown, "the fixture has a flagged frame"
+    m = re.search(r"<table id='flag-help'>.*?<tbody>(.*?)</tbody>", page, re.S)
+    assert m, "no flag table"
+    body = m.group(1)
+    assert body.count("<tr>") == len(shown)
+    for reason in shown:
+        when, cause, todo = FLAG_HELP[reason]
+        assert html.escape(reason, quote=True) in body and html.escape(todo, quote=True) in body
+    clean = dict(rep, quality=dict(rep["quality"], flagged=[], ok=True,
+                                   frames=[dict(f, flags=[]) for f in rep["quality"]["frames"]]))
+    assert "flag-help" not in render_report_html(clean)
+    odd = dict(rep, quality=dict(rep["quality"], frames=[dict(f, flags=["from a newer version"])
+                                                          for f in rep["quality"]["frames"]]))
+    assert "<td>from a newer version</td>" in render_report_html(odd)

@@ -23,6 +23,41 @@ import numpy as np
 
 from ..core.camera import Camera, project
 
+# The reasons a frame is flagged (``quality.frames[i].flags``), each with what a user reads about
+# it: (when it fires, its usual cause, what to do). One table for the code, report.html and
+# docs/report.md (tests/test_quality.py checks the page lists every reason).
+FEW_MATCHES = "few feature matches"
+UNEXPLAINED = "motion does not explain the matches"
+RENDER_DISAGREES = "rendered features disagree with the video"
+FITTED_DISAGREES = "features at the fitted vertices disagree with the video"
+TURN = "the body turns abruptly"
+VANISHED = "part of the object does not match the video"
+PENETRATES = "the fitted mesh penetrates itself"
+FLAG_HELP = {
+    FEW_MATCHES: ("the share of matches that pass the forward-backward check is below half the clip's median",
+                  "the frame's features changed (a cut, a corrupted or shuffled frame, the object left the image)",
+                  "look at the frame in preview.gif; drop or regenerate the video"),
+    UNEXPLAINED: ("the median distance between the fitted projections and the kept matches exceeds 2 feature pixels",
+                  "matches on the wrong part (left and right swapped), or motion the rig cannot make",
+                  "look at the limbs in preview.gif; a second view (--view) resolves left and right"),
+    RENDER_DISAGREES: ("the rendered cosine is more than 0.15 below the clip's median",
+                       "the fitted pose is wrong in this frame, or the video is",
+                       "look at the frame in preview.gif"),
+    FITTED_DISAGREES: ("the mean cosine of the video's features at the fitted vertices is below 0.8 of the clip's "
+                       "median", "a turned body (the video shows its back), a frame from elsewhere",
+                       "check the video for an abrupt turn; fit the clip up to it"),
+    TURN: ("the whole body rotates by more than 30 degrees from the previous frame",
+           "the video model flipped the object (MotionDreamer's failure case)",
+           "fit the frames before the turn, or regenerate the video"),
+    VANISHED: ("the share of vertices that match the rest of the clip and stop matching here (vanished_share) "
+               "rises 0.03 above the clip's median",
+               "a part vanished from the video's features for a few frames, or a limb is fitted off in these frames",
+               "look at the frames in preview.gif: where the part is gone from the video, the fit there is a guess"),
+    PENETRATES: ("the share of surface points inside the mesh exceeds the reference frame's by 0.02",
+                 "limbs fitted into each other (crossed legs with left and right confused), or a vanished part",
+                 "look at the limbs in preview.gif; a second view (--view) helps"),
+}
+
 
 def frame_quality(matches, fit_vertices: np.ndarray, camera: Camera, fit_error: np.ndarray,
                   reference_frame: int, *, max_residual: float = 2.0, min_inlier_ratio: float = 0.5,
@@ -48,11 +83,11 @@ def frame_quality(matches, fit_vertices: np.ndarray, camera: Camera, fit_error: 
         reasons = []
         if l != reference_frame:
             if share[l] < min_inlier_ratio * share_ref:
-                reasons.append("few feature matches")
+                reasons.append(FEW_MATCHES)
             if med_res[l] > max_residual:
-                reasons.append("motion does not explain the matches")
+                reasons.append(UNEXPLAINED)
             if not np.isfinite(cos[l]) or cos[l] < cos_ref - max_cos_drop:
-                reasons.append("rendered features disagree with the video")
+                reasons.append(RENDER_DISAGREES)
         if reasons:
             flagged.append(l)
         frames.append({"frame": l, "inlier_share": float(share[l]),
@@ -247,13 +282,13 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
         if l == reference_frame:
             continue
         if pen[l] > max_penetration:
-            rec["flags"].append("the fitted mesh penetrates itself")
+            rec["flags"].append(PENETRATES)
         if fc[l] < min_cosine_ratio * fc_ref:
-            rec["flags"].append("features at the fitted vertices disagree with the video")
+            rec["flags"].append(FITTED_DISAGREES)
         if turn[l] > max_turn_deg:
-            rec["flags"].append("the body turns abruptly")
+            rec["flags"].append(TURN)
         if vanished[l] - vanished_ref > max_vanished_rise:
-            rec["flags"].append("part of the object does not match the video")
+            rec["flags"].append(VANISHED)
         if rec["flags"] and l not in quality["flagged"]:
             quality["flagged"].append(l)
     quality["flagged"].sort()

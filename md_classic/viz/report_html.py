@@ -21,6 +21,7 @@ import sys
 import numpy as np
 
 from ..io.atomic import atomic_write_bytes
+from ..matching.quality import FLAG_HELP
 
 PACKAGES = ("md_classic", "numpy", "scipy", "embreex", "trimesh", "libigl", "pillow", "open3d",
             "imageio-ffmpeg")
@@ -280,6 +281,12 @@ def render_report_html(report: dict, gif: bytes | None = None, still: np.ndarray
                      "flags": "; ".join(r.get("flags") or []) or ("reference" if l == ref else "ok")})
     frames_html = _table(rows, table_id="frames", row_class=lambda r: "flagged" if r["frame"] in flagged
                          else ("reference" if r["frame"] == ref else ""))
+    reasons = sorted({f for r in qf.values() for f in (r.get("flags") or [])})
+    flag_help_html = ""
+    if reasons:  # what each reason in this report means (matching.quality.FLAG_HELP)
+        flag_help_html = "<h3>What the flags mean</h3>" + _table(
+            [{"flag": f, **dict(zip(("when", "usual cause", "what to do"), FLAG_HELP.get(f, ("", "", ""))))}
+             for f in reasons], table_id="flag-help")
 
     stages_html = _table([s for s in (report.get("stages") or []) if isinstance(s, dict)], table_id="stages")
     timings = report.get("timings_s") or {}
@@ -307,7 +314,7 @@ def render_report_html(report: dict, gif: bytes | None = None, still: np.ndarray
 <section id="previews" class="previews"><h2>Previews</h2>{''.join(prev)}</section>
 <section id="loss"><h2>Loss per stage</h2>{loss_svg(report.get('loss_history') or [])}
 <h3>Stages</h3><div class="scroll">{stages_html}</div><h3>Final loss terms</h3>{terms_html}</section>
-<section id="per-frame"><h2>Per-frame matches and quality</h2><div class="scroll">{frames_html}</div></section>
+<section id="per-frame"><h2>Per-frame matches and quality</h2><div class="scroll">{frames_html}</div>{flag_help_html}</section>
 <section id="timings-section"><h2>Timings (s)</h2>{timings_html}</section>
 <section id="config-section"><h2>Resolved config</h2>{config_html}</section>
 <section id="versions-section"><h2>Versions</h2>{versions_html}</section>
