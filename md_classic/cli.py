@@ -83,7 +83,7 @@ def quality_summary(quality: dict, n_frames: int) -> tuple[str, str | None]:
     shown = ", ".join(str(x) for x in flagged[:12]) + (", ..." if len(flagged) > 12 else "")
     return (f"quality FAILED ({len(flagged)} of {n_frames} frames flagged{risk})",
             f"quality check failed: frame(s) {shown} of {n_frames} flagged ({'; '.join(reasons)}); "
-            f"see \"quality\" in report.json")
+            f"what each reason means and what to do: report.html, \"What the flags mean\"")
 
 
 def _input_files(args) -> list:
