@@ -20,7 +20,7 @@ good fits (error ratio below 0.35, no dropout) with any flag.
         [--noise 0.02,0.1] [--seeds 0,1] [--quick] [--out-dir DIR]
 
 Writes benchmarks/results/quality_flags.json and docs/results/quality_flags.md (dated, with
-the commit and the command).
+the commit and the command); with ``--quick`` the page goes beside the JSON, not into docs/.
 """
 from __future__ import annotations
 
@@ -137,6 +137,16 @@ def markdown(summary: dict, records: list[dict], well_fitted: float) -> str:
 TITLE = "benchmarks/quality_flags.py: the vanished-part flag"
 
 
+def output_dirs(out_dir: str | None, quick: bool) -> tuple[Path, Path]:
+    """(folder of the JSON, folder of the page): ``out_dir`` for both when given; else
+    benchmarks/results/ and docs/results/, or benchmarks/results/ for both with ``quick``
+    (the docs page is the full run's)."""
+    if out_dir:
+        return Path(out_dir), Path(out_dir)
+    results = Path(__file__).resolve().parent / "results"
+    return results, (results if quick else _report.DOCS_RESULTS)
+
+
 def _ours_or_absent(path: Path) -> bool:
     """Whether ``path`` may be (over)written: absent, or a page / JSON this script wrote."""
     if not path.exists():
@@ -169,9 +179,8 @@ def main(argv=None) -> dict:
     for name in args.cases.split(","):
         if name not in pf.CASES:
             sys.exit(f"unknown case {name!r} ({', '.join(pf.CASES)})")
-    out_dir = Path(args.out_dir) if args.out_dir else Path(__file__).resolve().parent / "results"
-    json_path = out_dir / "quality_flags.json"
-    md_path = (Path(args.out_dir) if args.out_dir else _report.DOCS_RESULTS) / "quality_flags.md"
+    out_dir, md_dir = output_dirs(args.out_dir, args.quick)
+    json_path, md_path = out_dir / "quality_flags.json", md_dir / "quality_flags.md"
     for path in (json_path, md_path):
         if not _ours_or_absent(path):
             sys.exit(f"{path}: exists and was not written by quality_flags.py; not overwriting it (choose another --out-dir)")
@@ -193,8 +202,7 @@ def main(argv=None) -> dict:
     print("\n" + body)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(json_path, json.dumps({"summary": summary, "records": records}, indent=1))
-    page = _report.write_markdown("quality_flags", body, title=TITLE,
-                                  out_dir=args.out_dir)
+    page = _report.write_markdown("quality_flags", body, title=TITLE, out_dir=md_dir)
     print(f"wrote {json_path} and {page}")
     return summary
 

@@ -65,3 +65,12 @@ def test_a_run_does_not_overwrite_a_file_it_did_not_write(tmp_path):
                  "--seeds", "0", "--out-dir", str(tmp_path)])
     assert theirs.read_text() == "my notes\n"
     assert not (tmp_path / "quality_flags.json").exists()
+
+
+def test_a_quick_run_never_writes_the_docs_page(tmp_path):
+    import _report
+
+    assert qf.output_dirs(str(tmp_path), quick=True) == (tmp_path, tmp_path)
+    js, md = qf.output_dirs(None, quick=True)
+    assert md == js and md != _report.DOCS_RESULTS
+    assert qf.output_dirs(None, quick=False)[1] == _report.DOCS_RESULTS
