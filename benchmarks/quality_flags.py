@@ -184,21 +184,33 @@ def main(argv=None) -> dict:
     for path in (json_path, md_path):
         if not _ours_or_absent(path):
             sys.exit(f"{path}: exists and was not written by quality_flags.py; not overwriting it (choose another --out-dir)")
-    records = []
-    for name in args.cases.split(","):
-        for noise in (float(x) for x in args.noise.split(",")):
-            for variant in args.variants.split(","):
-                for seed in ([0] if variant == "unique" else [int(s) for s in args.seeds.split(",")]):
-                    rec = fit_record(name, variant, noise, seed, args.quick)
-                    if rec is None:
-                        print(f"{name}: skipped (data not available)", flush=True)
-                        break
-                    records.append(rec)
-                    fl = {rule: rule_flags(rec["frames"], *RULES[rule]) for rule in RULES}
-                    print(f"{name:15s} {variant:9s} noise {noise:<5g} seed {seed}  ratio {rec['ratio']:.3f}  "
-                          + "  ".join(f"{k}: {v}" for k, v in fl.items()), flush=True)
+    records, skipped = [], set()
+    jobs = [(name, noise, variant, seed) for name in args.cases.split(",")
+            for noise in (float(x) for x in args.noise.split(",")) for variant in args.variants.split(",")
+            for seed in ([0] if variant == "unique" else [int(s) for s in args.seeds.split(",")])]
+    interrupted = False
+    try:
+        for i, (name, noise, variant, seed) in enumerate(jobs):
+            if name in skipped:
+                continue
+            rec = fit_record(name, variant, noise, seed, args.quick)
+            if rec is None:
+                print(f"{name}: skipped (data not available)", flush=True)
+                skipped.add(name)
+                continue
+            records.append(rec)
+            fl = {rule: rule_flags(rec["frames"], *RULES[rule]) for rule in RULES}
+            print(f"[{i + 1}/{len(jobs)}] {name:15s} {variant:9s} noise {noise:<5g} seed {seed}  "
+                  f"ratio {rec['ratio']:.3f}  " + "  ".join(f"{k}: {v}" for k, v in fl.items()), flush=True)
+    except KeyboardInterrupt:  # keep the fits so far
+        print(f"\ninterrupted: judging the {len(records)} fits so far", flush=True)
+        if not records:
+            sys.exit(1)
+        interrupted = True
     summary = judge(records, args.well_fitted)
     body = markdown(summary, records, args.well_fitted)
+    if interrupted:
+        body = f"**Interrupted**: only the {len(records)} fits below were run.\n\n" + body
     print("\n" + body)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(json_path, json.dumps({"summary": summary, "records": records}, indent=1))

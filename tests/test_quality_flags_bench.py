@@ -74,3 +74,20 @@ def test_a_quick_run_never_writes_the_docs_page(tmp_path):
     js, md = qf.output_dirs(None, quick=True)
     assert md == js and md != _report.DOCS_RESULTS
     assert qf.output_dirs(None, quick=False)[1] == _report.DOCS_RESULTS
+
+
+def test_ctrl_c_judges_the_fits_so_far(tmp_path, monkeypatch):
+    real, calls = qf.fit_record, []
+
+    def fit_record(*a, **k):
+        calls.append(a)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(qf, "fit_record", fit_record)
+    summary = qf.main(["--quick", "--cases", "humanoid_walk", "--variants", "unique,dropout", "--noise", "0.02",
+                       "--seeds", "0", "--out-dir", str(tmp_path)])
+    assert summary["vanished"]["dropout_fits"] == 0  # the dropout fit never ran
+    assert (tmp_path / "quality_flags.md").read_text().count("**Interrupted**: only the 1 fits") == 1
+    assert len(json.loads((tmp_path / "quality_flags.json").read_text())["records"]) == 1
