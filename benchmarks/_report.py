@@ -57,3 +57,19 @@ def write_markdown(name: str, body: str, *, title: str | None = None, note: str 
     from md_classic.io.atomic import atomic_write_text  # a fresh temporary beside the page, renamed over it
 
     return atomic_write_text(out / f"{name}.md", text)
+
+
+def ours_or_absent(path: Path, md_title: str, json_start: bytes) -> bool:
+    """Whether a benchmark may (over)write ``path``: it does not exist, or it is a page or JSON
+    that script wrote: a ``.md`` starting with ``# md_title``, any other file whose first bytes
+    (after whitespace) are ``json_start`` (its top-level keys as that script dumps them)."""
+    path = Path(path)
+    if not path.exists():
+        return True
+    if not path.is_file():
+        return False
+    with open(path, "rb") as fh:
+        head = fh.read(4096)
+    if path.suffix == ".md":
+        return head.startswith(f"# {md_title}".encode())
+    return head.lstrip().startswith(json_start)

@@ -124,17 +124,8 @@ def _run_pairs(records: list, names, variants, seeds, kw, args, t0) -> None:
 
 
 def _ours_or_absent(path: Path) -> bool:
-    """Whether ``path`` may be (over)written: it does not exist, or it is a page or JSON this
-    script wrote (its title line, or its top-level keys)."""
-    if not path.exists():
-        return True
-    if not path.is_file():
-        return False
-    with open(path, "rb") as fh:
-        head = fh.read(4096)
-    if path.suffix == ".md":
-        return head.startswith(b"# benchmarks/compare_fits.py: ")
-    return head.lstrip().startswith(b'{\n  "a": ')
+    """Whether ``path`` may be (over)written: absent, or a page or JSON this script wrote."""
+    return _report.ours_or_absent(path, "benchmarks/compare_fits.py: ", b'{\n  "a": ')
 
 
 def main(argv=None) -> dict:
@@ -173,17 +164,13 @@ def main(argv=None) -> dict:
     if len(labels) != 2:
         sys.exit("--labels needs two names, comma-separated")
     variants = args.variants.split(",")
-    for v in variants:
-        if v not in pf.VARIANTS:
-            sys.exit(f"unknown variant {v!r} ({', '.join(pf.VARIANTS)})")
+    pf.check_names(variants=variants)
     seeds = [int(x) for x in args.seeds.split(",")]
     records = []
     t0 = time.perf_counter()
     print(f"{'case':15s} {'variant':9s} seed  {labels[0]:>10s} {labels[1]:>10s}   B/A", flush=True)
     names = args.cases.split(",")
-    for name in names:
-        if name not in pf.CASES:
-            sys.exit(f"unknown case {name!r} ({', '.join(pf.CASES)})")
+    pf.check_names(cases=names)
     try:
         _run_pairs(records, names, variants, seeds, kw, args, t0)
         interrupted = False

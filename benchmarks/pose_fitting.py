@@ -381,6 +381,17 @@ def markdown_table(results) -> str:
 VARIANTS = ("unique", "realistic", "coarse", "dropout", "turn")
 
 
+def check_names(cases=(), variants=()) -> None:
+    """Exit naming the first of ``cases`` not in CASES or of ``variants`` not in VARIANTS (the
+    scripts that take --cases / --variants check them before fitting anything)."""
+    for v in variants:
+        if v not in VARIANTS:
+            sys.exit(f"unknown variant {v!r} ({', '.join(VARIANTS)})")
+    for c in cases:
+        if c not in CASES:
+            sys.exit(f"unknown case {c!r} ({', '.join(CASES)})")
+
+
 def variant_realism(name: str, share: float, drift: float, seed: int = 0):
     """The :class:`md_classic.datasets.synthetic.Realism` of a benchmark variant: ``unique`` (the
     generator's unique features), ``realistic`` (mirror sharing ``share`` and drift ``drift``),

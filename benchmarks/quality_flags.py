@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import _report  # noqa: E402  (benchmarks/_report.py)
 from md_classic.core.metrics import mpjpe, pve  # noqa: E402
 from md_classic.io.atomic import atomic_write_text  # noqa: E402
+from md_classic.matching.quality import rise_over_clip  # noqa: E402
 import pose_fitting as pf  # noqa: E402
 
 # rule name -> (report field, rise over the clip's median that flags a frame)
@@ -47,12 +48,8 @@ GOOD_FIT = 0.35  # a fit with an error ratio below this counts as good
 
 def rule_flags(frames: list[dict], field: str, rise: float, reference_frame: int = 0) -> list[int]:
     """Frames (indices) whose ``field`` exceeds its median over the other frames by ``rise``."""
-    x = np.array([f[field] for f in frames], np.float64)
-    others = [l for l in range(len(x)) if l != reference_frame]
-    if not others:
-        return []
-    ref = float(np.median(x[others]))
-    return [l for l in others if x[l] - ref > rise]
+    r = rise_over_clip([f[field] for f in frames], reference_frame)
+    return [l for l in range(len(r)) if l != reference_frame and r[l] > rise]
 
 
 def faded_frames(n_frames: int) -> list[int]:
@@ -148,16 +145,8 @@ def output_dirs(out_dir: str | None, quick: bool) -> tuple[Path, Path]:
 
 
 def _ours_or_absent(path: Path) -> bool:
-    """Whether ``path`` may be (over)written: absent, or a page / JSON this script wrote."""
-    if not path.exists():
-        return True
-    if not path.is_file():
-        return False
-    with open(path, "rb") as fh:
-        head = fh.read(4096)
-    if path.suffix == ".md":
-        return head.startswith(f"# {TITLE}".encode())
-    return head.lstrip().startswith(b'{\n "summary": ')
+    """Whether ``path`` may be (over)written: absent, or a page or JSON this script wrote."""
+    return _report.ours_or_absent(path, TITLE, b'{\n "summary": ')
 
 
 def main(argv=None) -> dict:
@@ -173,12 +162,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="the quick case size (8 frames, 44x80, 32 channels)")
     ap.add_argument("--out-dir", default=None, help="write both files here instead")
     args = ap.parse_args(argv)
-    for v in args.variants.split(","):
-        if v not in pf.VARIANTS:
-            sys.exit(f"unknown variant {v!r} ({', '.join(pf.VARIANTS)})")
-    for name in args.cases.split(","):
-        if name not in pf.CASES:
-            sys.exit(f"unknown case {name!r} ({', '.join(pf.CASES)})")
+    pf.check_names(args.cases.split(","), args.variants.split(","))
     out_dir, md_dir = output_dirs(args.out_dir, args.quick)
     json_path, md_path = out_dir / "quality_flags.json", md_dir / "quality_flags.md"
     for path in (json_path, md_path):

@@ -172,12 +172,7 @@ def main(argv=None) -> list[dict]:
     args = ap.parse_args(argv)
     if args.variants == "all":
         args.variants = ",".join(pf.VARIANTS)
-    for v in args.variants.split(","):
-        if v not in pf.VARIANTS:
-            sys.exit(f"unknown variant {v!r} ({', '.join(pf.VARIANTS)})")
-    for c in args.cases.split(","):
-        if c not in pf.CASES:
-            sys.exit(f"unknown case {c!r} ({', '.join(pf.CASES)})")
+    pf.check_names(args.cases.split(","), args.variants.split(","))
     try:
         rows = run(args)
     except KeyboardInterrupt:

@@ -186,6 +186,15 @@ def vanished_shares(fitted: np.ndarray, reference_frame: int, lost_cosine: float
     return ((fitted < lost_cosine) & (fitted < own[None, :] - drop)).mean(axis=1)
 
 
+def rise_over_clip(values: np.ndarray, reference_frame: int) -> np.ndarray:
+    """[L] each frame's ``values`` [L] minus their median over the frames other than
+    ``reference_frame`` (zeros when there is no other frame): how far a frame stands out of its
+    own clip, what the per-frame flags compare with their thresholds."""
+    x = np.asarray(values, np.float64)
+    others = [l for l in range(len(x)) if l != reference_frame]
+    return x - float(np.median(x[others])) if others else np.zeros(len(x))
+
+
 def body_rotation_steps(fit_vertices: np.ndarray) -> np.ndarray:
     """[L] rotation angle (radians) of the best rigid fit (Kabsch) of each frame's vertices onto
     the previous frame's; 0 for frame 0."""
@@ -270,7 +279,7 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
     fc_ref = float(np.median(fc[others])) if others else 1.0
     fc_top = float(np.quantile(fc[others], 0.9)) if others else 1.0
     turn = np.degrees(body_rotation_steps(fit_vertices))
-    vanished_ref = float(np.median(vanished[others])) if others else 0.0
+    vanished_rise = rise_over_clip(vanished, reference_frame)
     static = np.asarray(static_error, np.float64)
     for l, rec in enumerate(quality["frames"]):
         rec["static_cosine"] = float(1.0 - static[l]) if np.isfinite(static[l]) else None
@@ -287,7 +296,7 @@ def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, mat
             rec["flags"].append(FITTED_DISAGREES)
         if turn[l] > max_turn_deg:
             rec["flags"].append(TURN)
-        if vanished[l] - vanished_ref > max_vanished_rise:
+        if vanished_rise[l] > max_vanished_rise:
             rec["flags"].append(VANISHED)
         if rec["flags"] and l not in quality["flagged"]:
             quality["flagged"].append(l)
