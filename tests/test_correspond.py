@@ -184,6 +184,24 @@ def test_scatter_add_pairs_on_every_layout():
         np.testing.assert_array_equal(G, want)
 
 
+def test_one_pair_index_serves_both_layouts_and_shapes():
+    # its element indices are cached per layout and shape: reuse across them must not mix up
+    from md_classic.objectives import PairIndex
+
+    rng = np.random.default_rng(7)
+    flat = rng.choice(28, 15, replace=False)
+    pairs = PairIndex(flat // 7, flat % 7)
+    for _ in range(2):
+        for V in (rng.standard_normal((7, 4, 3)).transpose(1, 0, 2), rng.standard_normal((4, 7, 3)),
+                  rng.standard_normal((4, 9, 3)), rng.standard_normal((9, 4, 3)).transpose(1, 0, 2)):
+            np.testing.assert_array_equal(pairs.gather(V), V[pairs.li, pairs.vi])
+            g = rng.standard_normal((15, 3))
+            want = np.array(V)
+            want[pairs.li, pairs.vi] += g
+            pairs.scatter_add(V, g)
+            np.testing.assert_array_equal(V, want)
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float16])
 def test_frames_normalised_on_demand_equal_unit_features(case, dtype):
     from md_classic.matching.correspond import GivenUnitFrame

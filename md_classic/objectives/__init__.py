@@ -9,12 +9,12 @@
   vertices (the default fit; smooth, no ray casting);
 * :mod:`.refinement` - :class:`RefinementObjective`, the reference objective plus the match term.
 """
-from .correspondence import CorrespondenceObjective, gather_pairs, scatter_add_pairs
+from .correspondence import CorrespondenceObjective, PairIndex, gather_pairs, scatter_add_pairs
 from .protocol import CastingObjective, Objective
 from .reference import CastSet, FrameCast, ReferenceObjective, unit_features
 from .refinement import RefinementObjective
 from .regularizers import depth_gradient_vertices, reference_depth_delta, regularizers, view_depth
 
 __all__ = ["CastSet", "CastingObjective", "CorrespondenceObjective", "FrameCast", "Objective",
-           "RefinementObjective", "ReferenceObjective", "depth_gradient_vertices", "gather_pairs",
+           "PairIndex", "RefinementObjective", "ReferenceObjective", "depth_gradient_vertices", "gather_pairs",
            "reference_depth_delta", "regularizers", "scatter_add_pairs", "unit_features", "view_depth"]

@@ -11,33 +11,62 @@ from ..models.base import AnimationModel
 from .regularizers import _frame_major, reference_depth_delta, regularizers
 
 
-def _pair_rows(V: np.ndarray, li: np.ndarray, vi: np.ndarray):
-    """(V's memory as [L*N, 3] rows, the row of each (frame, vertex) pair) when V [L, N, 3] is
-    contiguous as [L, N, 3] or as [N, L, 3] (the LBS output's layout); None otherwise."""
-    L, N = V.shape[:2]
-    if V.flags.c_contiguous:
-        return V.reshape(L * N, 3), li * N + vi
-    Vt = _frame_major(V)
-    if Vt is not None:
-        return Vt.reshape(N * L, 3), vi * L + li
-    return None
+class PairIndex:
+    """Unique (frame, vertex) pairs ``(li [m], vi [m])`` of [L, N, 3] arrays, read and written as
+    flat elements of the array's memory.
+
+    Both layouts the fit produces are served: C-contiguous [L, N, 3] and the LBS output's
+    [N, L, 3] memory seen as [L, N, 3]. The element indices ``3 * row + (0, 1, 2)`` are built
+    once per layout and shape: 1-D element indexing ran ~4x faster than row indexing of an
+    [M, 3] view (55k SMPL pairs: scatter 0.5 ms against 2.5 ms), and building the indices costs
+    more than one scatter. Other layouts fall back to ``V[li, vi]``.
+    """
+
+    def __init__(self, li: np.ndarray, vi: np.ndarray):
+        self.li, self.vi = np.asarray(li), np.asarray(vi)
+        self._elements_cache = {}
+
+    def _elements(self, V: np.ndarray):
+        """(V's memory as a 1-D array, the element indices [3m] of the pairs), or (None, None)."""
+        L, N = V.shape[:2]
+        if V.flags.c_contiguous:
+            key, flat = ("frame-major", L, N), V.reshape(-1)
+        else:
+            Vt = _frame_major(V)
+            if Vt is None:
+                return None, None
+            key, flat = ("vertex-major", L, N), Vt.reshape(-1)
+        idx = self._elements_cache.get(key)
+        if idx is None:
+            rows = self.li * N + self.vi if key[0] == "frame-major" else self.vi * L + self.li
+            idx = (3 * rows.astype(np.intp)[:, None] + np.arange(3)).ravel()
+            self._elements_cache[key] = idx
+        return flat, idx
+
+    def gather(self, V: np.ndarray) -> np.ndarray:
+        """V[li, vi] -> [m, 3] (V's dtype)."""
+        flat, idx = self._elements(V)
+        return V[self.li, self.vi] if flat is None else np.take(flat, idx).reshape(-1, 3)
+
+    def scatter_add(self, G: np.ndarray, g: np.ndarray) -> None:
+        """G[li, vi] += g [m, 3], in place."""
+        flat, idx = self._elements(G)
+        if flat is None:
+            G[self.li, self.vi] += g
+        else:
+            x = flat[idx]
+            x += np.ravel(g)
+            flat[idx] = x
 
 
 def gather_pairs(V: np.ndarray, li: np.ndarray, vi: np.ndarray) -> np.ndarray:
-    """V[li, vi] for V [L, N, 3]: a flat row take on V's memory (2-D fancy indexing on the
-    strided LBS view took ~7x longer: 54k pairs, 2.5 ms against 0.35 ms)."""
-    flat = _pair_rows(V, li, vi)
-    return V[li, vi] if flat is None else np.take(flat[0], flat[1], axis=0)
+    """V[li, vi] for V [L, N, 3] (:class:`PairIndex`; build one to read the same pairs often)."""
+    return PairIndex(li, vi).gather(V)
 
 
 def scatter_add_pairs(G: np.ndarray, li: np.ndarray, vi: np.ndarray, g: np.ndarray) -> None:
-    """G[li, vi] += g in place for unique (frame, vertex) pairs, by flat rows as
-    :func:`gather_pairs` reads them."""
-    flat = _pair_rows(G, li, vi)
-    if flat is None:
-        G[li, vi] += g
-    else:
-        flat[0][flat[1]] += g
+    """G[li, vi] += g in place for unique (frame, vertex) pairs (:class:`PairIndex`)."""
+    PairIndex(li, vi).scatter_add(G, g)
 
 
 class CorrespondenceObjective:
@@ -88,23 +117,24 @@ class CorrespondenceObjective:
         return self.views[0][1]
 
     def _window_matches(self, frames, view: int = 0):
-        """(frame index within the window [m], vertex [m], target uv [m, 2], weight [m]) of a
-        view's matches with weight > 0 (rejected ones and the pinned frame carry nothing); built
-        once per window."""
+        """(the pairs' :class:`PairIndex` (frame index within the window [m], vertex [m]), target
+        uv [m, 2], weight [m]) of a view's matches with weight > 0 (rejected ones and the pinned
+        frame carry nothing); built once per window."""
         key = tuple(np.asarray(frames).tolist())
         if self._pairs[view][0] != key:
             matches = self.views[view][1]
             w = matches.weight[frames]
             li, ni = np.nonzero(w > 0)
-            self._pairs[view] = (key, (li, matches.vertices[ni], matches.uv[frames][li, ni], w[li, ni]))
+            self._pairs[view] = (key, (PairIndex(li, matches.vertices[ni]), matches.uv[frames][li, ni],
+                                       w[li, ni]))
         return self._pairs[view][1]
 
     def _match_term(self, V, frames, grad, robust, gV=None, view: int = 0):
         """(match term value of a view, dL/dV [Lw, N, 3] or None) for the window's posed vertices
         V under the penalty ``robust``; the gradient is added into ``gV`` when given (saves a
         full-size temporary)."""
-        li, vi, tgt, wgt = self._window_matches(frames, view)
-        value, g = reprojection_term(gather_pairs(V, li, vi), self.views[view][0], tgt, wgt, robust,
+        pairs, tgt, wgt = self._window_matches(frames, view)
+        value, g = reprojection_term(pairs.gather(V), self.views[view][0], tgt, wgt, robust,
                                      self.scale, grad)
         value *= self.match_weight
         if not grad:
@@ -112,7 +142,7 @@ class CorrespondenceObjective:
         if gV is None:
             gV = np.zeros_like(V, dtype=np.float64)  # in V's memory layout
         g *= self.match_weight
-        scatter_add_pairs(gV, li, vi, g)  # (frame, vertex) pairs are unique
+        pairs.scatter_add(gV, g)  # (frame, vertex) pairs are unique
         return value, gV
 
     def _regularizer_terms(self, P, V, grad):

@@ -40,7 +40,7 @@ import numpy as np
 from ..core.camera import project
 from ..matching.correspond import Matches, reprojection_term
 from ..matching.lookalike import CANDIDATE_MARGIN, CANDIDATE_RADIUS
-from ..objectives.correspondence import CorrespondenceObjective, gather_pairs, scatter_add_pairs
+from ..objectives.correspondence import CorrespondenceObjective
 
 # a second candidate at least ALT_RADIUS feature pixels from the first; ambiguous within ALT_MARGIN
 # (cosine): the default fit's own values (md_classic.matching.lookalike)
@@ -104,9 +104,9 @@ class CandidateCorrespondenceObjective(CorrespondenceObjective):
     def _match_term(self, V, frames, grad, robust, gV=None, view: int = 0):
         if view != 0:
             return super()._match_term(V, frames, grad, robust, gV, view)
-        li, vi, tgt, wgt = self._window_matches(frames, view)
+        pairs, tgt, wgt = self._window_matches(frames, view)
         alt, has = self._window_alternatives(frames)
-        pts = gather_pairs(V, li, vi)
+        pts = pairs.gather(V)
         cam = self.views[0][0]
         if has.any():
             uv, _ = project(pts, cam)
@@ -119,7 +119,7 @@ class CandidateCorrespondenceObjective(CorrespondenceObjective):
         if gV is None:
             gV = np.zeros_like(V, dtype=np.float64)
         g *= self.match_weight
-        scatter_add_pairs(gV, li, vi, g)
+        pairs.scatter_add(gV, g)
         return value, gV
 
     def distances(self, params: np.ndarray):

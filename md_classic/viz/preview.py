@@ -287,10 +287,16 @@ def feature_pca_colours(features: np.ndarray, foreground: np.ndarray | None,
     flat = span < 1e-9  # fewer than 3 informative directions: that channel is mid grey
     scale = np.where(flat, 0.0, 1.0 / np.where(flat, 1.0, span)).astype(np.float32)
     offset = np.where(flat, 0.5, 0.0).astype(np.float32)
-    Vt, mu32, lo32 = V.T.astype(np.float32), mu.astype(np.float32), lo.astype(np.float32)
+    Vt, lo32 = V.T.astype(np.float32), lo.astype(np.float32)
+    shift = (mu @ V.T).astype(np.float32) + lo32  # (unit - mu) @ V^T - lo = unit @ V^T - shift
     out = np.empty((L, h, w, 3), dtype=np.uint8)
     for l in range(L):
-        c = ((unit(l) - mu32) @ Vt - lo32) * scale + offset
+        # raw features projected first, then divided by the pixel norms: the [h*w, A] unit map
+        # is never written (3 of 640 channels kept; ~3x faster than normalising the frame)
+        x = np.asarray(feats[l], dtype=np.float32).reshape(A, -1)
+        norms = np.sqrt(np.einsum("ap,ap->p", x, x))  # float32: colour levels, not cosines
+        proj = (Vt.T @ x).T / np.maximum(norms, np.float32(1e-12))[:, None]
+        c = (proj - shift) * scale + offset
         out[l] = np.clip(np.rint(255.0 * c), 0, 255).astype(np.uint8).reshape(h, w, 3)
     return out
 
