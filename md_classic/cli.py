@@ -70,8 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def quality_summary(quality: dict, n_frames: int) -> tuple[str, str | None]:
-    """(the summary's verdict, a warning line or None) of a fit's quality record."""
+def quality_summary(quality: dict, n_frames: int, report: str = "report.html") -> tuple[str, str | None]:
+    """(the summary's verdict, a warning line or None) of a fit's quality record; report: the
+    path of the fit's report.html, which the warning points to for what the flags mean."""
     if not quality:
         return "quality not checked", None
     risk = quality.get("risk")
@@ -83,7 +84,7 @@ def quality_summary(quality: dict, n_frames: int) -> tuple[str, str | None]:
     shown = ", ".join(str(x) for x in flagged[:12]) + (", ..." if len(flagged) > 12 else "")
     return (f"quality FAILED ({len(flagged)} of {n_frames} frames flagged{risk})",
             f"quality check failed: frame(s) {shown} of {n_frames} flagged ({'; '.join(reasons)}); "
-            f"what each reason means and what to do: report.html, \"What the flags mean\"")
+            f"what each reason means and what to do: {report}, \"What the flags mean\"")
 
 
 def _input_files(args) -> list:
@@ -117,7 +118,8 @@ def fit_and_save(args):
 def _run_fit(args, t_wall0: float) -> int:
     result, cfg = fit_and_save(args)
     out = cfg.output
-    verdict, warning = quality_summary(result.quality, len(result.vertices))
+    verdict, warning = quality_summary(result.quality, len(result.vertices),
+                                       report=os.path.join(os.path.abspath(args.out), "report.html"))
     wall = time.perf_counter() - t_wall0
     print(f"md-classic: {len(result.vertices)} frames, loss {result.loss:.5f} "
           f"(render {result.terms.get('render', float('nan')):.5f}), mean fit error "

@@ -2,6 +2,7 @@
 import json
 import os
 import pickle
+import re
 import subprocess
 import sys
 import zipfile
@@ -254,6 +255,21 @@ def test_demo_realistic_fits_features_made_like_real_ones(tmp_path):
 
     assert build_parser().parse_args(["demo", "--realistic"]).realistic
     assert not build_parser().parse_args(["demo"]).realistic
+    # a failed verdict names the report.html the demo wrote for that fit (the rig's is in rig/)
+    for named in re.findall(r"what to do: (\S+report\.html),", buf.getvalue()):
+        assert os.path.isfile(named), named
+
+
+def test_the_quality_warning_names_the_report_it_points_to():
+    from md_classic.cli import quality_summary
+
+    failed = {"ok": False, "risk": 0.4, "flagged": [2, 3], "frames": [{"flags": []}, {"flags": []},
+                                                                     {"flags": ["b"]}, {"flags": ["a", "b"]}]}
+    verdict, warning = quality_summary(failed, 4, report="/data/out/report.html")
+    assert verdict == "quality FAILED (2 of 4 frames flagged, risk 0.40)"
+    assert "frame(s) 2, 3 of 4 flagged (a; b)" in warning
+    assert warning.endswith('/data/out/report.html, "What the flags mean"')
+    assert quality_summary({"ok": True, "score": 0.9, "risk": 0.1}, 4) == ("quality ok (score 0.90, risk 0.10)", None)
 
 
 def _fit_command(p):

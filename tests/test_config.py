@@ -305,6 +305,9 @@ def test_summary_prints_the_quality_verdict_and_strict_fails(inputs, tmp_path, c
     bad_risk = json.loads((tmp_path / "bad" / "report.json").read_text())["quality"]["risk"]
     assert f"flagged, risk {bad_risk:.2f})" in out.out and bad_risk > risk
     assert re.search(r"md-classic: warning: quality check failed: frame\(s\) .*2.* flagged", out.err), out.err
+    # it points to the table of flag reasons in this fit's own report, which exists
+    report = tmp_path / "bad" / "report.html"
+    assert f'{report}, "What the flags mean"' in out.err and "What the flags mean" in report.read_text()
     assert main(_fit_args(bad, tmp_path / "strict", "--quiet", "--strict")) == 3
     assert (tmp_path / "strict" / "report.json").exists()  # written all the same
 

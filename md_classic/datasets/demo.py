@@ -26,8 +26,9 @@ def motion_errors(vertices: np.ndarray, gt_frames: np.ndarray) -> dict:
             "fit_over_diagonal": fit / diag, "static_over_diagonal": static / diag}
 
 
-def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream, realism=None):
-    """A procedural rigged humanoid walking: fit its skeleton, compare joints with the truth."""
+def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream, realism=None, out_dir="rig"):
+    """A procedural rigged humanoid walking: fit its skeleton, compare joints with the truth;
+    out_dir: where the caller writes its outputs (named in the quality verdict)."""
     import tempfile
 
     from ..pipeline.fit import fit
@@ -49,17 +50,19 @@ def run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream, re
     static = float(mpjpe(np.repeat(gj[:1], L, 0), gj).mean())
     errs = {"mpjpe_fit_m": fit_e, "mpjpe_static_m": static, "ratio": fit_e / static}
     print(f"demo: rig fit in {result.timings['total']:.1f} s; MPJPE fit {100 * fit_e:.1f} cm  static "
-          f"first frame {100 * static:.1f} cm  (fit/static = {fit_e / static:.2f}); {_verdict(result)}",
+          f"first frame {100 * static:.1f} cm  (fit/static = {fit_e / static:.2f}); {_verdict(result, out_dir)}",
           file=stream)
     return result, errs, lambda path: save_rig_case(case, path)
 
 
-def _verdict(result) -> str:
+def _verdict(result, out_dir: str) -> str:
     """The fit's quality verdict as ``md-classic fit`` prints it (:func:`md_classic.cli.quality_summary`),
-    with the flagged frames and their reasons where it failed."""
+    with the flagged frames and their reasons where it failed; out_dir: where its report.html
+    will be written."""
     from ..cli import quality_summary
 
-    verdict, warning = quality_summary(result.quality, len(result.vertices))
+    verdict, warning = quality_summary(result.quality, len(result.vertices),
+                                       report=os.path.join(os.path.abspath(out_dir), "report.html"))
     return verdict if warning is None else f"{verdict}: {warning}"
 
 
@@ -102,10 +105,10 @@ def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames:
     print(f"demo: fit in {result.timings['total']:.1f} s, {result.n_evaluations} objective evaluations",
           file=stream)
     print(f"demo: mean per-vertex error  fit {errs['fit']:.4f}  static first frame {errs['static']:.4f}  "
-          f"(fit/static = {errs['ratio']:.2f}; mesh height 1.0); {_verdict(result)}", file=stream)
+          f"(fit/static = {errs['ratio']:.2f}; mesh height 1.0); {_verdict(result, out_dir)}", file=stream)
 
     rig_result, rig_errs, rig_inputs = run_rig_demo(feature_size, n_frames, n_channels, noise, progress, stream,
-                                                    realism)
+                                                    realism, out_dir=os.path.join(out_dir, "rig"))
 
     def extra(tmp):
         import json
@@ -119,6 +122,6 @@ def run_demo(out_dir: str = "md_classic_demo", feature_size=(88, 160), n_frames:
 
     result.save(out_dir, fps=fps, extra=extra, force=force)
     print(f"demo: wrote {os.path.abspath(out_dir)}/ (result.npz, frames/, animation.glb, "
-          f"preview.gif, report.json, inputs/; the rigged character in rig/)", file=stream)
+          f"preview.gif, report.json, report.html, inputs/; the rigged character in rig/)", file=stream)
     errs["seconds"] = time.perf_counter() - t0
     return errs
