@@ -38,11 +38,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import _report  # noqa: E402  (benchmarks/_report.py)
 from md_classic.core.metrics import mpjpe, pve  # noqa: E402
 from md_classic.io.atomic import atomic_write_text  # noqa: E402
-from md_classic.matching.quality import rise_over_clip  # noqa: E402
+from md_classic.matching.quality import MAX_VANISHED_RISE, rise_over_clip  # noqa: E402
 import pose_fitting as pf  # noqa: E402
 
 # rule name -> (report field, rise over the clip's median that flags a frame)
-RULES = {"vanished": ("vanished_share", 0.03), "lost": ("lost_share", 0.06)}
+# (the default is the product's own threshold; 0.06 was the lost-share rule's, commit 94271a0)
+RULES = {"vanished": ("vanished_share", MAX_VANISHED_RISE), "lost": ("lost_share", 0.06)}
 GOOD_FIT = 0.35  # a fit with an error ratio below this counts as good
 
 

@@ -23,6 +23,16 @@ import numpy as np
 
 from ..core.camera import Camera, project
 
+# The flags' thresholds: the defaults of frame_quality() and plausibility(), and the numbers
+# FLAG_HELP states, so that the two cannot drift apart.
+MIN_INLIER_RATIO = 0.5  # a frame's kept-match share against the clip's median
+MAX_RESIDUAL = 2.0  # median reprojection residual of the kept matches, feature pixels
+MAX_COS_DROP = 0.15  # rendered cosine below the clip's median
+MIN_COSINE_RATIO = 0.8  # mean fitted cosine against the clip's median
+MAX_TURN_DEG = 30.0  # whole-body rotation from the previous frame
+MAX_VANISHED_RISE = 0.03  # vanished_share above the clip's median
+MAX_PENETRATION = 0.02  # share of surface points inside the mesh above the reference frame's
+
 # The reasons a frame is flagged (``quality.frames[i].flags``), each with what a user reads about
 # it: (when it fires, its usual cause, what to do). One table for the code, report.html and
 # docs/report.md (tests/test_quality.py checks the page lists every reason).
@@ -34,34 +44,37 @@ TURN = "the body turns abruptly"
 VANISHED = "part of the object does not match the video"
 PENETRATES = "the fitted mesh penetrates itself"
 FLAG_HELP = {
-    FEW_MATCHES: ("the share of matches that pass the forward-backward check is below half the clip's median",
+    FEW_MATCHES: (f"the share of matches that pass the forward-backward check is below {MIN_INLIER_RATIO:g} of the "
+                  "clip's median",
                   "the frame's features changed (a cut, a corrupted or shuffled frame, the object left the image)",
                   "look at the frame in preview.gif; drop or regenerate the video"),
-    UNEXPLAINED: ("the median distance between the fitted projections and the kept matches exceeds 2 feature pixels",
+    UNEXPLAINED: (f"the median distance between the fitted projections and the kept matches exceeds {MAX_RESIDUAL:g} "
+                  "feature pixels",
                   "matches on the wrong part (left and right swapped), or motion the rig cannot make",
                   "look at the limbs in preview.gif; a second view (--view) resolves left and right"),
-    RENDER_DISAGREES: ("the rendered cosine is more than 0.15 below the clip's median",
+    RENDER_DISAGREES: (f"the rendered cosine is more than {MAX_COS_DROP:g} below the clip's median",
                        "the fitted pose is wrong in this frame, or the video is",
                        "look at the frame in preview.gif"),
-    FITTED_DISAGREES: ("the mean cosine of the video's features at the fitted vertices is below 0.8 of the clip's "
-                       "median", "a turned body (the video shows its back), a frame from elsewhere",
+    FITTED_DISAGREES: (f"the mean cosine of the video's features at the fitted vertices is below "
+                       f"{MIN_COSINE_RATIO:g} of the clip's median",
+                       "a turned body (the video shows its back), a frame from elsewhere",
                        "check the video for an abrupt turn; fit the clip up to it"),
-    TURN: ("the whole body rotates by more than 30 degrees from the previous frame",
+    TURN: (f"the whole body rotates by more than {MAX_TURN_DEG:g} degrees from the previous frame",
            "the video model flipped the object (MotionDreamer's failure case)",
            "fit the frames before the turn, or regenerate the video"),
     VANISHED: ("the share of vertices that match the rest of the clip and stop matching here (vanished_share) "
-               "rises 0.03 above the clip's median",
+               f"rises {MAX_VANISHED_RISE:g} above the clip's median",
                "a part vanished from the video's features for a few frames, or a limb is fitted off in these frames",
                "look at the frames in preview.gif: where the part is gone from the video, the fit there is a guess"),
-    PENETRATES: ("the share of surface points inside the mesh exceeds the reference frame's by 0.02",
+    PENETRATES: (f"the share of surface points inside the mesh exceeds the reference frame's by {MAX_PENETRATION:g}",
                  "limbs fitted into each other (crossed legs with left and right confused), or a vanished part",
                  "look at the limbs in preview.gif; a second view (--view) helps"),
 }
 
 
 def frame_quality(matches, fit_vertices: np.ndarray, camera: Camera, fit_error: np.ndarray,
-                  reference_frame: int, *, max_residual: float = 2.0, min_inlier_ratio: float = 0.5,
-                  max_cos_drop: float = 0.15) -> dict:
+                  reference_frame: int, *, max_residual: float = MAX_RESIDUAL,
+                  min_inlier_ratio: float = MIN_INLIER_RATIO, max_cos_drop: float = MAX_COS_DROP) -> dict:
     """Per-frame quality records and flags.
 
     matches: :class:`~md_classic.matching.correspond.Matches`; fit_vertices: [L, N, 3] fitted vertices
@@ -236,9 +249,10 @@ def relative_render_error(fit_error: np.ndarray, static_error: np.ndarray, refer
 
 def plausibility(quality: dict, fit_vertices: np.ndarray, faces: np.ndarray, matches, vertex_features,
                  features, camera: Camera, reference_frame: int, *, fit_error: np.ndarray,
-                 static_error: np.ndarray, max_penetration: float = 0.02,
-                 min_cosine_ratio: float = 0.8, max_turn_deg: float = 30.0, lost_cosine: float = 0.5,
-                 vanish_drop: float = 0.3, max_vanished_rise: float = 0.03) -> dict:
+                 static_error: np.ndarray, max_penetration: float = MAX_PENETRATION,
+                 min_cosine_ratio: float = MIN_COSINE_RATIO, max_turn_deg: float = MAX_TURN_DEG,
+                 lost_cosine: float = 0.5, vanish_drop: float = 0.3,
+                 max_vanished_rise: float = MAX_VANISHED_RISE) -> dict:
     """Add the plausibility signals to a :func:`frame_quality` record (in place, returned).
 
     Per frame: ``interpenetration`` (:func:`interpenetration`, above the reference frame's),

@@ -29,16 +29,16 @@ class PairIndex:
     def _elements(self, V: np.ndarray):
         """(V's memory as a 1-D array, the element indices [3m] of the pairs), or (None, None)."""
         L, N = V.shape[:2]
-        if V.flags.c_contiguous:
-            key, flat = ("frame-major", L, N), V.reshape(-1)
-        else:
+        if V.flags.c_contiguous:  # memory [L, N, 3]
+            key, flat = ("LN", L, N), V.reshape(-1)
+        else:  # memory [N, L, 3] seen as [L, N, 3] (regularizers._frame_major), or another layout
             Vt = _frame_major(V)
             if Vt is None:
                 return None, None
-            key, flat = ("vertex-major", L, N), Vt.reshape(-1)
+            key, flat = ("NL", L, N), Vt.reshape(-1)
         idx = self._elements_cache.get(key)
         if idx is None:
-            rows = self.li * N + self.vi if key[0] == "frame-major" else self.vi * L + self.li
+            rows = self.li * N + self.vi if key[0] == "LN" else self.vi * L + self.li
             idx = (3 * rows.astype(np.intp)[:, None] + np.arange(3)).ravel()
             self._elements_cache[key] = idx
         return flat, idx

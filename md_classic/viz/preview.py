@@ -264,8 +264,11 @@ def feature_pca_colours(features: np.ndarray, foreground: np.ndarray | None,
         raise ValueError(f"features must have shape [L, A, h, w], got {list(feats.shape)}")
     L, A, h, w = feats.shape
 
-    def unit(l: int) -> np.ndarray:  # [h*w, A] float32, one frame at a time (bounded memory)
-        x = np.asarray(feats[l], dtype=np.float32).reshape(A, -1).T
+    def raw(l: int) -> np.ndarray:  # [A, h*w] float32, one frame at a time (bounded memory)
+        return np.asarray(feats[l], dtype=np.float32).reshape(A, -1)
+
+    def unit(l: int) -> np.ndarray:  # [h*w, A] unit rows
+        x = raw(l).T
         return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
     ref = unit(reference_frame)
@@ -293,7 +296,7 @@ def feature_pca_colours(features: np.ndarray, foreground: np.ndarray | None,
     for l in range(L):
         # raw features projected first, then divided by the pixel norms: the [h*w, A] unit map
         # is never written (3 of 640 channels kept; ~3x faster than normalising the frame)
-        x = np.asarray(feats[l], dtype=np.float32).reshape(A, -1)
+        x = raw(l)
         norms = np.sqrt(np.einsum("ap,ap->p", x, x))  # float32: colour levels, not cosines
         proj = (Vt.T @ x).T / np.maximum(norms, np.float32(1e-12))[:, None]
         c = (proj - shift) * scale + offset
